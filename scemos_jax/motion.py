@@ -34,7 +34,6 @@ import numpy as np
 
 from scemos_jax.rotations import (
     heading_of,
-    matrix_to_rot6d,
     rot6d_to_matrix,
     rotate_y,
     trailing,

@@ -61,13 +61,14 @@ def quat_conj(q):
 def axis_angle_to_quat(aa):
     """Rotation vectors [..., 3] (radians) -> unit quaternions [..., 4] (w >= 0)."""
     xp = xp_of(aa)
-    angle = xp.linalg.norm(aa, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    small = angle < 1e-4
-    safe = xp.where(small, xp.ones_like(angle), angle)
-    # sin(a/2)/a, with its Taylor series near zero so gradients and values stay finite.
-    k = xp.where(small, 0.5 - angle**2 / 48.0, xp.sin(half) / safe)
-    return xp.concatenate([xp.cos(half), aa * k], axis=-1)
+    angle2 = xp.sum(aa * aa, axis=-1, keepdims=True)
+    small = angle2 < 1e-8
+    # The sqrt of the squared norm is only taken where it is safe, so gradients stay finite at zero; near
+    # zero, Taylor series of cos(a/2) and sin(a/2)/a are used.
+    angle = xp.sqrt(xp.where(small, xp.ones_like(angle2), angle2))
+    w = xp.where(small, 1.0 - angle2 / 8.0, xp.cos(0.5 * angle))
+    k = xp.where(small, 0.5 - angle2 / 48.0, xp.sin(0.5 * angle) / angle)
+    return xp.concatenate([w, aa * k], axis=-1)
 
 
 def quat_to_axis_angle(q):
@@ -106,9 +107,7 @@ def matrix_to_quat(m):
     m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
     m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
     m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    t = xp.stack(
-        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1
-    )
+    t = xp.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=-1)
     r = xp.sqrt(xp.maximum(t, _EPS))  # 2|q_k| for the candidate's leading component
     cand = xp.stack(
         [
@@ -161,9 +160,7 @@ def yaw_matrix(yaw):
     xp = xp_of(yaw)
     c, s = xp.cos(yaw), xp.sin(yaw)
     z, o = xp.zeros_like(yaw), xp.ones_like(yaw)
-    return xp.stack(
-        [xp.stack([c, z, s], -1), xp.stack([z, o, z], -1), xp.stack([-s, z, c], -1)], axis=-2
-    )
+    return xp.stack([xp.stack([c, z, s], -1), xp.stack([z, o, z], -1), xp.stack([-s, z, c], -1)], axis=-2)
 
 
 def heading_of(m):

@@ -29,7 +29,11 @@ def gait(num_frames: int, *, heading: float = 0.0, start=(0.0, 0.0), speed: floa
     q = R.axis_angle_to_quat(aa).astype(np.float32)
     dist = speed * t
     root = np.stack(
-        [start[0] + np.sin(heading) * dist, np.full_like(t, standing_pelvis_height() - 0.02), start[1] + np.cos(heading) * dist],
+        [
+            start[0] + np.sin(heading) * dist,
+            np.full_like(t, standing_pelvis_height() - 0.02),
+            start[1] + np.cos(heading) * dist,
+        ],
         axis=-1,
     ).astype(np.float32)
     pos, _ = forward_kinematics(R.quat_to_matrix(q), root)
@@ -46,7 +50,9 @@ def floor_scene(scene_id: str, size: float = 8.0) -> tuple[SceneMeta, bytes]:
     return meta, floor.export(file_type="ply")
 
 
-def write_walk_dataset(path, *, scenes=("s_train", "s_val", "s_test"), per_scene: int = 2, frames: int = 200, seed: int = 0):
+def write_walk_dataset(
+    path, *, scenes=("s_train", "s_val", "s_test"), per_scene: int = 2, frames: int = 200, seed: int = 0
+):
     """A dataset of straight walks on flat floors: one scene per split."""
     w = DatasetWriter(path, name="walks", source="test", overwrite=True)
     rng = np.random.default_rng(seed)

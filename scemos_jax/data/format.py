@@ -334,7 +334,13 @@ class DatasetWriter:
             "positions": np.asarray(positions, np.float32),
             "contacts": np.asarray(contacts).astype(np.uint8),
         }
-        info = {"id": seq_id, "scene": scene, "split": split, "length": t, "texts": [[int(a), int(b), str(x)] for a, b, x in texts]}
+        info = {
+            "id": seq_id,
+            "scene": scene,
+            "split": split,
+            "length": t,
+            "texts": [[int(a), int(b), str(x)] for a, b, x in texts],
+        }
         self._seqs.append(_PendingSequence(info, arrays))
 
     def finish(self, progress: bool = False) -> Dataset:
@@ -396,4 +402,3 @@ def dataset_summary(ds: Dataset, window: int = 80, stride: int = 20) -> dict[str
             "distinct_texts": len({t.text for i in idx for t in ds.sequences[i].texts}),
         }
     return out
-

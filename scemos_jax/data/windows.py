@@ -65,7 +65,7 @@ def window_features(ds: Dataset, windows: np.ndarray, length: int = WINDOW) -> t
     con = np.asarray(ds.contacts[frames.reshape(-1)], np.float32).reshape(len(windows), length, 4)
     prev_pos = np.asarray(ds.positions[prev])
     feats, start = encode(pos, rot, con, prev_pos, fps=ds.fps)
-    return feats.astype(np.float32), start.astype(np.float32)
+    return feats.astype(np.float32, copy=False), start.astype(np.float32, copy=False)
 
 
 def compute_normalizer(
@@ -155,10 +155,11 @@ class WindowLoader:
         idx_full = np.concatenate([idx, np.repeat(idx[:1], pad)]) if pad else idx
         w = self.windows[idx_full]
         feats, start = window_features(self.ds, w, self.length)
-        if self.normalizer is not None:
-            feats = self.normalizer.normalize(feats)
+        if self.normalizer is not None:  # in place: the batch array is ours
+            feats -= self.normalizer.mean
+            feats *= 1.0 / self.normalizer.std
         return {
-            "features": feats.astype(np.float32),
+            "features": feats,
             "start": start,
             "scene": self._scene_of_seq[w[:, 0]],
             "text": w[:, 2].astype(np.int32),

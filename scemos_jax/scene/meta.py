@@ -122,7 +122,9 @@ def parse_scene_meta(d: dict, src: str = "<scene meta>") -> SceneMeta:
         for k, t in enumerate(_get(o, "targets", list, w, src)):
             tw = f"{w}targets[{k}]."
             targets.append(
-                Target(_get(t, "kind", str, tw, src), _vec(t, "position", 3, tw, src), _get(t, "heading", float, tw, src))
+                Target(
+                    _get(t, "kind", str, tw, src), _vec(t, "position", 3, tw, src), _get(t, "heading", float, tw, src)
+                )
             )
         box_min, box_max = _vec(o, "box_min", 3, w, src), _vec(o, "box_max", 3, w, src)
         if any(a > b for a, b in zip(box_min, box_max)):
