@@ -6,10 +6,12 @@ A crash or an interrupt while writing leaves the previous file (or nothing) in p
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -42,8 +44,13 @@ def write_npy(path, array: np.ndarray) -> None:
 
 
 def write_npz(path, **arrays) -> None:
-    with atomic_path(path, ".npz") as tmp:
-        np.savez(tmp, **arrays)
+    """An uncompressed .npz (readable by np.load) whose bytes depend only on the arrays: zip entries carry a
+    fixed timestamp, so the same content always gives the same file (reproducible datasets)."""
+    with atomic_path(path, ".npz") as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
+        for name, a in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asarray(a), allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
 
 
 def write_bytes(path, data: bytes) -> None:

@@ -19,7 +19,7 @@ from scemos_jax.skeleton import PARENTS
 
 _DEFAULT_COLORS = {"floor": (0.82, 0.80, 0.76), "wall": (0.70, 0.72, 0.75)}
 _GREY = (0.65, 0.65, 0.65)
-_LIGHT = np.array([0.35, 0.85, 0.4]) / np.linalg.norm([0.35, 0.85, 0.4])
+_LIGHT = np.array([-0.4, 0.8, -0.45]) / np.linalg.norm([-0.4, 0.8, -0.45])  # from the camera's side
 
 
 def face_colors(mesh: trimesh.Trimesh, meta: SceneMeta | None) -> np.ndarray:
@@ -65,10 +65,14 @@ class Camera:
         return cls(centre + [0, 20.0, 0], centre, size, ortho_extent=extent)
 
     @classmethod
-    def corner(cls, meta_or_bounds, size: int, height: float = 3.2, fov_deg: float = 60.0) -> Camera:
+    def corner(cls, meta_or_bounds, size: int, fov_deg: float = 60.0) -> Camera:
+        """Looking down at the room centre from above its (-x, -z) corner, far enough to see the whole floor."""
         lo, hi = _floor_rect(meta_or_bounds)
-        centre = np.array([(lo[0] + hi[0]) / 2, 0.3, (lo[1] + hi[1]) / 2])
-        eye = np.array([lo[0] - 0.8, height, lo[1] - 0.8])
+        centre = np.array([(lo[0] + hi[0]) / 2, 0.0, (lo[1] + hi[1]) / 2])
+        diag = float(np.hypot(hi[0] - lo[0], hi[1] - lo[1]))
+        out = np.array([lo[0], 0.0, lo[1]]) - centre
+        out /= np.linalg.norm(out)
+        eye = centre + out * 0.75 * diag + np.array([0.0, 0.85 * diag, 0.0])
         return cls(eye, centre, size, fov_deg=fov_deg)
 
 
@@ -96,7 +100,7 @@ def draw_scene(mesh: trimesh.Trimesh, meta: SceneMeta | None, cam: Camera, skip_
     facing = np.einsum("fi,fi->f", normals, cam.eye - tri.mean(1)) > 0  # back-face culling
     keep &= facing & (depth > 0.05).all(1)
     order = np.argsort(-depth.mean(1)[keep] if cam.ortho is None else tri[keep][:, :, 1].max(1))
-    shade = 0.45 + 0.55 * np.clip(normals @ _LIGHT, 0, 1)
+    shade = 0.6 + 0.4 * np.clip(normals @ _LIGHT, 0, 1)
     img = Image.new("RGB", (cam.size, cam.size), (250, 250, 250))
     d = ImageDraw.Draw(img)
     idx = np.flatnonzero(keep)[order]

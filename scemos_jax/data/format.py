@@ -380,7 +380,7 @@ class DatasetWriter:
             from scemos_jax.data.windows import compute_normalizer  # windows imports this module
 
             norm = compute_normalizer(ds, STATS_WINDOW, STATS_STRIDE, progress=progress)
-            np.savez(tmp / "stats.npz", mean=norm.mean, std=norm.std)
+            io.write_npz(tmp / "stats.npz", mean=norm.mean, std=norm.std)
         return load_dataset(self.path)
 
 

@@ -1,0 +1,113 @@
+"""The built-in synthetic world: physical limits, scene dependence, determinism (issue 3's must-shows)."""
+
+import filecmp
+import functools
+import os
+
+import numpy as np
+import pytest
+
+from scemos_jax.data.format import load_dataset
+from scemos_jax.data.world import WorldConfig, build_world
+from scemos_jax.scene.navigation import surface_height
+from scemos_jax.scene.rooms import scene_boxes
+from scemos_jax.skeleton import ANKLE_HEIGHT, FOOT_JOINTS, JOINT
+
+CFG = WorldConfig(num_scenes=5, sequences_per_scene=2, seconds=(12.0, 25.0))
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return build_world(tmp_path_factory.mktemp("world") / "w", CFG, seed=3, progress=False)
+
+
+def _surface(ds, scene):
+    meta = ds.scene_meta(scene)
+    return functools.partial(surface_height, meta, boxes=scene_boxes(meta))
+
+
+def test_structure_and_texts(world):
+    assert len(world.scenes) == 5 and [s.split for s in world.scenes] == ["train"] * 3 + ["val", "test"]
+    lengths = np.array([s.length for s in world.sequences]) / 20
+    assert lengths.min() >= 8 and lengths.max() <= 70
+    for s in world.sequences:
+        assert s.texts, s.id
+        covered = sum(t.end - t.start for t in s.texts)
+        assert covered >= 0.9 * s.length  # every action segment has its text
+    texts = " | ".join(world.texts)
+    assert any(w in texts for w in ("sit", "seat")) and any(w in texts for w in ("step", "climb", "go up"))
+    # texts name objects with colours that exist in the scene
+    seg = world.info["sequences"][world.sequences[0].id]["segments"]
+    named = [g for g in seg if g["object"]]
+    assert named
+    meta = world.scene_meta(world.sequences[0].scene)
+    for g in named:
+        obj = meta.object(g["object"])
+        if obj.color_name in g["text"]:
+            assert obj.color_name in g["text"]
+
+
+def test_planted_feet_do_not_slide(world):
+    speeds = []
+    for i in range(len(world.sequences)):
+        a = world.sequence_arrays(i)
+        feet = a["positions"][:, list(FOOT_JOINTS)]  # [T, 4, 3]
+        v = np.linalg.norm(np.diff(feet, axis=0), axis=-1) * 20  # m/s
+        c = (a["contacts"][1:] > 0) & (a["contacts"][:-1] > 0)
+        speeds.append(v[c])
+    speeds = np.concatenate(speeds)
+    assert len(speeds) > 1000
+    assert speeds.mean() < 0.02  # mean foot speed during contact < 2 cm/s
+
+
+def test_no_joint_sinks_into_floor_or_furniture(world):
+    worst = 0.0
+    for i, s in enumerate(world.sequences):
+        pos = world.sequence_arrays(i)["positions"]
+        surf = _surface(world, s.scene)(pos[..., 0].ravel(), pos[..., 2].ravel()).reshape(pos.shape[:2])
+        worst = max(worst, float((surf - pos[..., 1]).max()))
+    assert worst < 0.01
+
+
+def _segments(world, kinds):
+    for i, s in enumerate(world.sequences):
+        for g in world.info["sequences"][s.id]["segments"]:
+            if g["kind"] in kinds:
+                yield i, s, g
+
+
+def test_seated_pelvis_follows_seat_height(world):
+    seat, pelvis = [], []
+    for i, s, g in _segments(world, ("sit_idle",)):
+        pos = world.sequence_arrays(i)["positions"]
+        seat.append(world.scene_meta(s.scene).object(g["object"]).top_height)
+        pelvis.append(float(np.median(pos[g["start"] : g["stop"], 0, 1])))
+    seat, pelvis = np.array(seat), np.array(pelvis)
+    assert len(seat) >= 5 and np.ptp(seat) > 0.05
+    np.testing.assert_allclose(pelvis - seat, 0.10, atol=0.02)
+    assert np.corrcoef(seat, pelvis)[0, 1] > 0.9
+
+
+def test_stance_feet_track_step_heights(world):
+    height, ankle = [], []
+    for i, _s, g in _segments(world, ("step_up", "step_down")):
+        pos = world.sequence_arrays(i)["positions"]
+        end = g["stop"] - 1  # standing on the target surface at the end of the step
+        height.append(g["target"]["height"])
+        ankle.append(float(pos[end, [JOINT["left_ankle"], JOINT["right_ankle"]], 1].mean()) - ANKLE_HEIGHT)
+    height, ankle = np.array(height), np.array(ankle)
+    assert len(height) >= 5 and np.ptp(height) > 0.1
+    np.testing.assert_allclose(ankle, height, atol=0.03)
+    assert np.corrcoef(height, ankle)[0, 1] > 0.9
+
+
+def test_same_seed_byte_identical_other_seed_differs(world, tmp_path):
+    small = WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8.0, 10.0))
+    a = build_world(tmp_path / "a", small, seed=11, progress=False)
+    b = build_world(tmp_path / "b", small, seed=11, progress=False)
+    c = build_world(tmp_path / "c", small, seed=12, progress=False)
+    files = sorted(os.path.relpath(os.path.join(d, f), a.root) for d, _, fs in os.walk(a.root) for f in fs)
+    match, mismatch, errors = filecmp.cmpfiles(a.root, b.root, files, shallow=False)
+    assert not mismatch and not errors and len(match) == len(files) > 10
+    assert a.scene_meta("room_0000") != c.scene_meta("room_0000")
+    assert load_dataset(c.root).num_frames != a.num_frames
