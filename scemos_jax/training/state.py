@@ -45,7 +45,10 @@ class TrainState(struct.PyTreeNode):
         )
 
     def apply_gradients(self, grads, model_state=None, ema_decay: float | None = None) -> TrainState:
-        updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
+        # optax mixes weakly typed counters and float32 moments; keep it working under the tests' strict
+        # dtype promotion (the model code itself stays strict).
+        with jax.numpy_dtype_promotion("standard"):
+            updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
         params = optax.apply_updates(self.params, updates)
         ema = self.ema_params
         if ema is not None and ema_decay is not None:
