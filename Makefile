@@ -51,7 +51,7 @@ bench: $(STAMP) system
 lock:
 	rm -rf .lockvenv && $(PYTHON) -m venv .lockvenv
 	.lockvenv/bin/pip install -q -r requirements.in
-	(echo "# Pinned environment (pip freeze of a clean venv from requirements.in; regenerate with `make lock`)."; .lockvenv/bin/pip freeze --exclude-editable) > requirements.lock
+	(echo "# Pinned environment (pip freeze of a clean venv from requirements.in; regenerate with make lock)."; .lockvenv/bin/pip freeze --exclude-editable) > requirements.lock
 	rm -rf .lockvenv
 
 clean-venv:
