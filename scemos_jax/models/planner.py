@@ -1,0 +1,514 @@
+"""The global motion planner (paper Sec. 3.2): a causal transformer over motion tokens, conditioned on text and
+the BEV image features, with classifier-free guidance and a KV-cached decoder.
+
+Vocabulary: the tokenizer's ``K = codebook_size`` codes are ids ``0 .. K-1``; ``START = K`` opens every
+sequence, ``END = K + 1`` follows the last motion token, ``PAD = K + 2`` fills the rest. ``V = K + 3``.
+
+Conditioning (``PlannerConfig.conditioning``):
+
+* ``"prefix"`` (default; the paper's inference section "feed F_text and F_dino as a prefix"): the projected text
+  features -- the token sequence with its mask (``text_input="tokens"``) or one pooled vector
+  (``text_input="pooled"``) -- and the projected image patches are laid out before the start token, each slot
+  with its own learned type and position embedding. The prefix attends **bidirectionally** among itself (it is
+  known in full before decoding starts, so nothing is gained by a causal prefix, and its cache is computed in
+  one pass); padded text slots are masked as keys. Motion tokens attend to the whole prefix and causally to
+  tokens at positions <= their own. The prefix never attends to tokens.
+* ``"concat"`` (the method section, Fig. 2): no prefix; each input token is its embedding + its positional
+  embedding + linear projections of the pooled text vector (masked mean of the token features when given a
+  sequence) and of the mean image patch feature.
+
+Classifier-free guidance: during training the text and the image are dropped per example (``cond_drop_prob``
+drops both together, ``text_drop_prob`` / ``image_drop_prob`` drop each one independently on top), with masks
+drawn from an explicit key. A dropped condition is replaced by learned null embeddings in the projected space:
+dropped text becomes a single null slot (the other text slots are masked out, so not even the prompt length
+leaks), a dropped image becomes a learned null vector in every patch slot. The unconditional model used for
+guidance drops both. At sampling, ``logits = uncond + s * (cond - uncond)``, with cond and uncond stacked in one
+batched forward.
+
+Decoding (:func:`generate`) is one jitted function: a prefill pass computes the prefix keys/values, then a
+``lax.scan`` over positions runs one token per step against a fixed-size KV cache. Its shapes depend only on
+(batch, text length, number of tokens), so it compiles once per shape, never per token or per prompt.
+
+Pre-LN blocks: ``x + Attn(LN(x))``, ``x + MLP(LN(x))``, a final LN and a linear head to ``V`` logits.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+CONDITIONINGS = ("prefix", "concat")
+TEXT_INPUTS = ("tokens", "pooled")
+UNCOND_MODES = ("all", "text", "image")
+_NEG = -1e9  # masked attention score; exp() underflows to exactly 0 in float32
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Planner hyper-parameters (paper Sec. 4.1 defaults: 8 layers, 8 heads, width 512, 1024 codes, 20 tokens,
+    49 DINOv2-B patches of 768, T5-large text of 1024)."""
+
+    num_layers: int = 8
+    num_heads: int = 8
+    width: int = 512
+    mlp_ratio: int = 4
+    dropout: float = 0.1
+    codebook_size: int = 1024
+    max_tokens: int = 20  # motion tokens per sequence; positions = max_tokens + 1 (start .. last code)
+    text_dim: int = 1024
+    image_dim: int = 768
+    image_patches: int = 49
+    max_text_tokens: int = 64  # text slots of the prefix (token input); longer prompts are an error
+    conditioning: str = "prefix"
+    text_input: str = "tokens"
+    cond_drop_prob: float = 0.1  # drop text and image together (trains the unconditional model)
+    text_drop_prob: float = 0.0  # in addition, drop the text alone
+    image_drop_prob: float = 0.0  # in addition, drop the image alone
+
+    def __post_init__(self):
+        if self.conditioning not in CONDITIONINGS:
+            raise ValueError(f"PlannerConfig.conditioning must be one of {CONDITIONINGS}, got {self.conditioning!r}")
+        if self.text_input not in TEXT_INPUTS:
+            raise ValueError(f"PlannerConfig.text_input must be one of {TEXT_INPUTS}, got {self.text_input!r}")
+        if self.width % self.num_heads:
+            raise ValueError(f"PlannerConfig.width {self.width} is not divisible by num_heads {self.num_heads}")
+        for name in ("dropout", "cond_drop_prob", "text_drop_prob", "image_drop_prob"):
+            p = getattr(self, name)
+            if not 0.0 <= p < 1.0:
+                raise ValueError(f"PlannerConfig.{name} must be in [0, 1), got {p}")
+        for name in ("num_layers", "num_heads", "width", "mlp_ratio", "codebook_size", "max_tokens", "text_dim",
+                     "image_dim", "image_patches", "max_text_tokens"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def start_id(self) -> int:
+        return self.codebook_size
+
+    @property
+    def end_id(self) -> int:
+        return self.codebook_size + 1
+
+    @property
+    def pad_id(self) -> int:
+        return self.codebook_size + 2
+
+    @property
+    def vocab_size(self) -> int:
+        return self.codebook_size + 3
+
+    @property
+    def num_positions(self) -> int:
+        """Input positions: the start token and up to ``max_tokens`` codes (the last predicts END)."""
+        return self.max_tokens + 1
+
+    def prefix_length(self, text_len: int | None = None) -> int:
+        """Prefix slots for a text of ``text_len`` tokens (0 in "concat" mode)."""
+        if self.conditioning == "concat":
+            return 0
+        n_text = 1 if self.text_input == "pooled" else (self.max_text_tokens if text_len is None else text_len)
+        return n_text + self.image_patches
+
+
+# ----------------------------------------------------------------------------------------------------- inputs
+
+
+def check_text(cfg: PlannerConfig, text, text_mask, image, where: str = "planner input") -> None:
+    """Raises ValueError naming ``where`` when the conditioning arrays do not fit ``cfg`` (shapes only)."""
+    if image.ndim != 3 or image.shape[1:] != (cfg.image_patches, cfg.image_dim):
+        raise ValueError(
+            f"{where}: image features must be [B, {cfg.image_patches}, {cfg.image_dim}], got {tuple(image.shape)}"
+        )
+    b = image.shape[0]
+    if cfg.text_input == "pooled":
+        if text.shape != (b, cfg.text_dim):
+            raise ValueError(f"{where}: pooled text must be [{b}, {cfg.text_dim}], got {tuple(text.shape)}")
+    else:
+        if text.ndim != 3 or text.shape[0] != b or text.shape[2] != cfg.text_dim:
+            raise ValueError(f"{where}: text tokens must be [{b}, S, {cfg.text_dim}], got {tuple(text.shape)}")
+        if text.shape[1] > cfg.max_text_tokens:
+            raise ValueError(
+                f"{where}: text has {text.shape[1]} tokens, more than PlannerConfig.max_text_tokens="
+                f"{cfg.max_text_tokens}"
+            )
+        if text_mask is None or tuple(text_mask.shape) != tuple(text.shape[:2]):
+            got = None if text_mask is None else tuple(text_mask.shape)
+            raise ValueError(f"{where}: text_mask must be [{b}, {text.shape[1]}] with the text tokens, got {got}")
+
+
+def sample_drop_masks(cfg: PlannerConfig, key: jax.Array, batch: int) -> tuple[jax.Array, jax.Array]:
+    """Per-example CFG drop masks (drop_text [B], drop_image [B], bool) drawn from ``key``."""
+    u = jax.random.uniform(key, (3, batch))
+    both = u[0] < cfg.cond_drop_prob
+    return both | (u[1] < cfg.text_drop_prob), both | (u[2] < cfg.image_drop_prob)
+
+
+# ----------------------------------------------------------------------------------------------------- layers
+
+
+def _attention_weights(q, k, mask):
+    """Softmax attention weights [B, H, Lq, Lk] of q [B, Lq, H, D], k [B, Lk, H, D]; mask [B, Lq, Lk] bool."""
+    scale = 1.0 / np.sqrt(q.shape[-1])
+    s = jnp.einsum("bqhd,bkhd->bhqk", q, k) * scale
+    s = jnp.where(mask[:, None], s, _NEG)
+    return jax.nn.softmax(s, axis=-1)
+
+
+class SelfAttention(nn.Module):
+    num_heads: int
+    width: int
+    dropout: float = 0.0
+
+    def setup(self):
+        head = self.width // self.num_heads
+        self.qkv = nn.DenseGeneral((3, self.num_heads, head), name="qkv")
+        self.out = nn.DenseGeneral(self.width, axis=(-2, -1), name="out")
+        self.drop = nn.Dropout(self.dropout)
+
+    def __call__(self, x, mask, deterministic: bool, cache=None):
+        """x [B, L, W]; mask [B, L, Lk] bool. Without ``cache`` Lk = L; with ``cache = (k, v, index)`` (k/v
+        [B, Lk, H, D], index a scalar) this call's keys/values are written at ``index`` first. Returns the output
+        [B, L, W] and (k, v) -- this call's own (no cache) or the updated cache."""
+        qkv = self.qkv(x)  # [B, L, 3, H, D]
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        if cache is not None:
+            ck, cv, index = cache
+            k = jax.lax.dynamic_update_slice_in_dim(ck, k, index, axis=1)
+            v = jax.lax.dynamic_update_slice_in_dim(cv, v, index, axis=1)
+        w = _attention_weights(q, k, mask)
+        w = self.drop(w, deterministic=deterministic)
+        o = jnp.einsum("bhqk,bkhd->bqhd", w, v)
+        return self.out(o), (k, v)
+
+
+class Block(nn.Module):
+    num_heads: int
+    width: int
+    mlp_ratio: int
+    dropout: float
+
+    def setup(self):
+        self.ln1 = nn.LayerNorm(name="ln1")
+        self.attn = SelfAttention(self.num_heads, self.width, self.dropout, name="attn")
+        self.ln2 = nn.LayerNorm(name="ln2")
+        self.fc1 = nn.Dense(self.width * self.mlp_ratio, name="fc1")
+        self.fc2 = nn.Dense(self.width, name="fc2")
+        self.drop = nn.Dropout(self.dropout)
+
+    def __call__(self, x, mask, deterministic: bool, cache=None):
+        a, kv = self.attn(self.ln1(x), mask, deterministic, cache)
+        x = x + self.drop(a, deterministic=deterministic)
+        h = self.fc2(nn.gelu(self.fc1(self.ln2(x))))
+        return x + self.drop(h, deterministic=deterministic), kv
+
+
+# ------------------------------------------------------------------------------------------------------ model
+
+
+class Conditioning(NamedTuple):
+    """Projected conditioning: prefix [B, Lp, W] with its key mask [B, Lp] (Lp = 0 in "concat" mode) and the
+    per-token additive vector [B, W] ("concat" mode; zeros in "prefix" mode)."""
+
+    prefix: jax.Array
+    prefix_mask: jax.Array
+    token_add: jax.Array
+
+
+class MotionPlanner(nn.Module):
+    """Causal transformer P(z_i | z_<i, F_text, F_img); see the module docstring for the layout.
+
+    Methods (``apply(..., method=...)``): ``__call__`` (teacher-forced logits), ``condition``, ``prefill`` and
+    ``decode_step`` (the KV-cached decoder used by :func:`generate`).
+    """
+
+    cfg: PlannerConfig
+
+    def setup(self):
+        c = self.cfg
+        init = nn.initializers.normal(0.02)
+        self.token_embed = nn.Embed(c.vocab_size, c.width, embedding_init=init, name="token_embed")
+        self.pos_embed = self.param("pos_embed", init, (c.num_positions, c.width))
+        self.text_proj = nn.Dense(c.width, name="text_proj")
+        self.image_proj = nn.Dense(c.width, name="image_proj")
+        self.null_text = self.param("null_text", init, (c.width,))
+        self.null_image = self.param("null_image", init, (c.width,))
+        if c.conditioning == "prefix":
+            n_text = 1 if c.text_input == "pooled" else c.max_text_tokens
+            self.text_pos = self.param("text_pos", init, (n_text, c.width))
+            self.image_pos = self.param("image_pos", init, (c.image_patches, c.width))
+            self.type_embed = self.param("type_embed", init, (3, c.width))  # text, image, motion token
+        self.blocks = [
+            Block(c.num_heads, c.width, c.mlp_ratio, c.dropout, name=f"block{i}") for i in range(c.num_layers)
+        ]
+        self.ln_f = nn.LayerNorm(name="ln_f")
+        self.head = nn.Dense(c.vocab_size, name="head")
+        self.drop = nn.Dropout(c.dropout)
+
+    # -- conditioning
+
+    def condition(self, text, text_mask, image, drop_text=None, drop_image=None) -> Conditioning:
+        """Projects the conditioning; rows with ``drop_text`` / ``drop_image`` (bool [B]) get the null embeddings.
+
+        text: [B, S, text_dim] with text_mask [B, S] bool (text_input="tokens") or [B, text_dim] (pooled);
+        image: [B, P, image_dim] patch features.
+        """
+        c = self.cfg
+        b = image.shape[0]
+        drop_text = jnp.zeros((b,), bool) if drop_text is None else drop_text
+        drop_image = jnp.zeros((b,), bool) if drop_image is None else drop_image
+        img = self.image_proj(image.astype(jnp.float32))  # [B, P, W]
+        txt = self.text_proj(text.astype(jnp.float32))  # [B, S, W] or [B, W]
+        if c.text_input == "pooled":
+            txt = txt[:, None]
+            text_mask = jnp.ones((b, 1), bool)
+        else:
+            text_mask = text_mask.astype(bool)
+        if c.conditioning == "concat":
+            wt = text_mask.astype(jnp.float32)[..., None]
+            pooled = jnp.sum(txt * wt, axis=1) / jnp.maximum(jnp.sum(wt, axis=1), 1.0)  # masked mean, [B, W]
+            t_vec = jnp.where(drop_text[:, None], self.null_text[None], pooled)
+            i_vec = jnp.where(drop_image[:, None], self.null_image[None], jnp.mean(img, axis=1))
+            return Conditioning(jnp.zeros((b, 0, c.width)), jnp.zeros((b, 0), bool), t_vec + i_vec)
+        s = txt.shape[1]
+        first = (jnp.arange(s) == 0)[None]  # [1, S]
+        txt = jnp.where(drop_text[:, None, None], jnp.broadcast_to(self.null_text, txt.shape), txt)
+        text_mask = jnp.where(drop_text[:, None], first, text_mask)
+        img = jnp.where(drop_image[:, None, None], jnp.broadcast_to(self.null_image, img.shape), img)
+        txt = txt + (self.text_pos[:s] + self.type_embed[0][None])[None]
+        img = img + (self.image_pos + self.type_embed[1][None])[None]
+        prefix = jnp.concatenate([txt, img], axis=1)
+        mask = jnp.concatenate([text_mask, jnp.ones(img.shape[:2], bool)], axis=1)
+        return Conditioning(prefix, mask, jnp.zeros((b, c.width)))
+
+    def _embed_tokens(self, tokens, positions, cond: Conditioning):
+        """tokens [B, T] int, positions [T] int -> [B, T, W]."""
+        x = self.token_embed(tokens) + self.pos_embed[positions][None] + cond.token_add[:, None]
+        if self.cfg.conditioning == "prefix":
+            x = x + self.type_embed[2][None, None]
+        return x
+
+    def _head(self, x):
+        return self.head(self.ln_f(x))
+
+    # -- training / full forward
+
+    def __call__(self, tokens_in, text, text_mask, image, *, train: bool = False, drop_text=None, drop_image=None,
+                 cond_key=None):  # fmt: skip
+        """Teacher-forced next-token logits.
+
+        Args:
+          tokens_in: [B, T] int32, T <= max_tokens + 1: START followed by the codes (see :func:`teacher_forcing`).
+          text, text_mask, image: conditioning, see :meth:`condition`.
+          train: enables dropout (rng stream "dropout").
+          drop_text, drop_image: explicit CFG drop masks [B] bool (override ``cond_key``).
+          cond_key: when given (and no explicit masks), CFG drop masks are drawn from it with the config's
+            probabilities (:func:`sample_drop_masks`).
+        Returns:
+          logits [B, T, V] float32; position t predicts token t+1 of the input (the code after it, or END).
+        """
+        c = self.cfg
+        b, t = tokens_in.shape
+        if t > c.num_positions:
+            raise ValueError(f"MotionPlanner: {t} input tokens, more than max_tokens + 1 = {c.num_positions}")
+        if cond_key is not None and drop_text is None and drop_image is None:
+            drop_text, drop_image = sample_drop_masks(c, cond_key, b)
+        cond = self.condition(text, text_mask, image, drop_text, drop_image)
+        x = self._embed_tokens(tokens_in, jnp.arange(t), cond)
+        x = jnp.concatenate([cond.prefix, x], axis=1)  # [B, Lp + T, W]
+        x = self.drop(x, deterministic=not train)
+        lp = cond.prefix.shape[1]
+        n = lp + t
+        key_valid = jnp.concatenate([cond.prefix_mask, jnp.ones((b, t), bool)], axis=1)  # [B, n]
+        q_idx, k_idx = np.arange(n)[:, None], np.arange(n)[None, :]
+        allowed = jnp.asarray((k_idx < lp) | (k_idx <= q_idx))  # prefix keys: all; token keys: causal
+        mask = allowed[None] & key_valid[:, None, :]  # [B, n, n]
+        for blk in self.blocks:
+            x, _ = blk(x, mask, not train)
+        return self._head(x[:, lp:])
+
+    # -- KV-cached decoding
+
+    def prefill(self, cond: Conditioning):
+        """Keys/values of the prefix per layer: tuple of (k, v) [B, Lp, H, D] (empty in "concat" mode)."""
+        x, pm = cond.prefix, cond.prefix_mask
+        mask = jnp.broadcast_to(pm[:, None, :], (x.shape[0], x.shape[1], x.shape[1]))
+        kvs = []
+        for blk in self.blocks:
+            x, kv = blk(x, mask, True)
+            kvs.append(kv)
+        return tuple(kvs)
+
+    def decode_step(self, token, position, cache, key_mask, cond: Conditioning):
+        """One decoding step: token [B] at input position ``position`` (scalar int; cache slot Lp + position).
+
+        cache: tuple over layers of (k, v) [B, Lp + N, H, D]; key_mask [B, Lp + N] bool (valid prefix slots and
+        the token slots <= position). Returns the logits [B, V] and the updated cache.
+        """
+        lp = cond.prefix.shape[1]
+        x = self._embed_tokens(token[:, None], position[None], cond)  # [B, 1, W]
+        mask = key_mask[:, None, :]
+        new = []
+        for blk, (k, v) in zip(self.blocks, cache):
+            x, kv = blk(x, mask, True, (k, v, lp + position))
+            new.append(kv)
+        return self._head(x)[:, 0], tuple(new)
+
+
+# --------------------------------------------------------------------------------------------------- training
+
+
+def teacher_forcing(tokens, cfg: PlannerConfig):
+    """Inputs, targets and weights for teacher forcing from code sequences.
+
+    Args:
+      tokens: [B, n] int32, n <= max_tokens: codes in [0, K) followed by END or PAD (any id >= K) for shorter
+        sequences; everything after the first non-code entry is ignored.
+    Returns:
+      inputs [B, n+1] (START, codes...), targets [B, n+1] (codes..., END at the sequence's length, PAD after),
+      weights [B, n+1] float32 (1 up to and including the END target, 0 after), lengths [B] int32.
+    """
+    tokens = jnp.asarray(tokens, jnp.int32)
+    b, n = tokens.shape
+    if n > cfg.max_tokens:
+        raise ValueError(f"planner batch: {n} tokens per sequence, more than PlannerConfig.max_tokens={cfg.max_tokens}")
+    is_code = (tokens >= 0) & (tokens < cfg.codebook_size)
+    lengths = jnp.sum(jnp.cumprod(is_code.astype(jnp.int32), axis=1), axis=1)  # leading codes
+    pos = jnp.arange(n + 1)[None]  # [1, n+1]
+    padded = jnp.concatenate([tokens, jnp.full((b, 1), cfg.pad_id, jnp.int32)], axis=1)
+    len_c = lengths[:, None]
+    targets = jnp.where(pos < len_c, padded, jnp.where(pos == len_c, cfg.end_id, cfg.pad_id))
+    inputs = jnp.concatenate([jnp.full((b, 1), cfg.start_id, jnp.int32), targets[:, :-1]], axis=1)
+    weights = (pos <= len_c).astype(jnp.float32)
+    return inputs, targets, weights, lengths
+
+
+def planner_loss(logits, targets, weights):
+    """Mean cross-entropy (nats per weighted target) and accuracy; logits [B, T, V], targets/weights [B, T]."""
+    logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
+    nll = -jnp.take_along_axis(logp, targets[..., None], axis=-1)[..., 0]
+    total = jnp.maximum(jnp.sum(weights), 1.0)
+    loss = jnp.sum(nll * weights) / total
+    acc = jnp.sum((jnp.argmax(logits, axis=-1) == targets).astype(jnp.float32) * weights) / total
+    return loss, {"loss": loss, "accuracy": acc, "perplexity": jnp.exp(loss)}
+
+
+# --------------------------------------------------------------------------------------------------- sampling
+
+
+class Plan(NamedTuple):
+    """Sampled plan: tokens [B, N] int32 (codes; END after the last code, PAD after END), lengths [B] int32
+    (codes before END), logits [B, N, V] float32 guided logits before temperature/top-k (None unless asked)."""
+
+    tokens: jax.Array
+    lengths: jax.Array
+    logits: Any = None
+
+
+def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, num_tokens: int | None = None,
+             guidance_scale: float | None = None, temperature: float = 1.0, top_k: int | None = None,
+             greedy: bool = True, allow_end: bool = True, uncond: str = "all",
+             return_logits: bool = False) -> Plan:  # fmt: skip
+    """Samples motion tokens autoregressively with a KV cache (one compiled program per shape).
+
+    Args:
+      model, params: the planner and its ``params`` (the dict under "params", or the full variables).
+      text: [B, S, text_dim] (with text_mask [B, S]) or [B, text_dim] pooled, per the config's text_input.
+      image: [B, P, image_dim] BEV patch features.
+      key: PRNG key for sampling (unused when greedy).
+      num_tokens: tokens to produce (<= max_tokens + 1; default max_tokens).
+      guidance_scale: None = conditional model only; s = classifier-free guidance
+        ``uncond + s * (cond - uncond)`` in one stacked batch (s = 1: conditional, s = 0: unconditional).
+      temperature, top_k: sampling controls (ignored when greedy); START and PAD are never sampled.
+      greedy: argmax decoding (the paper).
+      allow_end: False forbids END, so exactly ``num_tokens`` codes are produced.
+      uncond: what the unconditional branch drops: "all" (text and image), "text" or "image".
+      return_logits: also return the guided logits.
+    """
+    cfg = model.cfg
+    num_tokens = cfg.max_tokens if num_tokens is None else int(num_tokens)
+    if not 1 <= num_tokens <= cfg.num_positions:
+        raise ValueError(f"generate: num_tokens must be in [1, {cfg.num_positions}], got {num_tokens}")
+    if uncond not in UNCOND_MODES:
+        raise ValueError(f"generate: uncond must be one of {UNCOND_MODES}, got {uncond!r}")
+    if top_k is not None and not 1 <= top_k <= cfg.vocab_size:
+        raise ValueError(f"generate: top_k must be in [1, {cfg.vocab_size}], got {top_k}")
+    text, image = jnp.asarray(text), jnp.asarray(image)
+    if cfg.text_input == "tokens" and text_mask is None:
+        raise ValueError("generate: text_mask is required with text_input='tokens'")
+    text_mask = jnp.ones(text.shape[:1], bool) if text_mask is None else jnp.asarray(text_mask, bool)
+    check_text(cfg, text, text_mask if cfg.text_input == "tokens" else None, image, "generate")
+    variables = params if "params" in params else {"params": params}
+    guided = guidance_scale is not None
+    scale = jnp.asarray(1.0 if guidance_scale is None else guidance_scale, jnp.float32)
+    return _planner_decode(
+        model, variables, text, text_mask, image, key, scale, jnp.asarray(temperature, jnp.float32),
+        num_tokens=num_tokens, guided=guided, uncond=uncond, top_k=top_k, greedy=greedy, allow_end=allow_end,
+        return_logits=return_logits,
+    )  # fmt: skip
+
+
+@partial(
+    jax.jit,
+    static_argnames=("model", "num_tokens", "guided", "uncond", "top_k", "greedy", "allow_end", "return_logits"),
+)
+def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, *, num_tokens, guided,
+                    uncond, top_k, greedy, allow_end, return_logits):  # fmt: skip
+    cfg = model.cfg
+    b = image.shape[0]
+    if guided:  # rows [0, B): conditional, [B, 2B): unconditional
+        stack = lambda a: jnp.concatenate([a, a], axis=0)  # noqa: E731
+        text, text_mask, image = stack(text), stack(text_mask), stack(image)
+        off, on = jnp.zeros((b,), bool), jnp.ones((b,), bool)
+        drop_text = jnp.concatenate([off, on if uncond in ("all", "text") else off])
+        drop_image = jnp.concatenate([off, on if uncond in ("all", "image") else off])
+    else:
+        drop_text = drop_image = None
+    tm = text_mask if cfg.text_input == "tokens" else None
+    cond = model.apply(variables, text, tm, image, drop_text, drop_image, method=MotionPlanner.condition)
+    prefix_kv = model.apply(variables, cond, method=MotionPlanner.prefill)
+    rows = image.shape[0]
+    head = cfg.width // cfg.num_heads
+    empty = jnp.zeros((rows, num_tokens, cfg.num_heads, head), jnp.float32)
+    cache = tuple((jnp.concatenate([k, empty], axis=1), jnp.concatenate([v, empty], axis=1)) for k, v in prefix_kv)
+
+    banned = np.zeros((cfg.vocab_size,), bool)
+    banned[[cfg.start_id, cfg.pad_id]] = True
+    if not allow_end:
+        banned[cfg.end_id] = True
+    banned = jnp.asarray(banned)
+
+    def step(carry, t):
+        cache, tok_in, done = carry
+        seen = jnp.broadcast_to(jnp.arange(num_tokens) <= t, (rows, num_tokens))
+        key_mask = jnp.concatenate([cond.prefix_mask, seen], axis=1)
+        inp = jnp.concatenate([tok_in, tok_in]) if guided else tok_in
+        logits, cache = model.apply(variables, inp, t, cache, key_mask, cond, method=MotionPlanner.decode_step)
+        if guided:
+            c, u = logits[:b], logits[b:]
+            logits = u + scale * (c - u)
+        masked = jnp.where(banned[None], -jnp.inf, logits)
+        if greedy:
+            nxt = jnp.argmax(masked, axis=-1).astype(jnp.int32)
+        else:
+            z = masked / jnp.maximum(temperature, 1e-6)
+            if top_k is not None:
+                kth = jax.lax.top_k(z, top_k)[0][:, -1:]
+                z = jnp.where(z < kth, -jnp.inf, z)
+            nxt = jax.random.categorical(jax.random.fold_in(key, t), z, axis=-1).astype(jnp.int32)
+        nxt = jnp.where(done, cfg.pad_id, nxt)
+        done = done | (nxt == cfg.end_id)
+        return (cache, nxt, done), (nxt, logits if return_logits else None)
+
+    start = jnp.full((b,), cfg.start_id, jnp.int32)
+    init = (cache, start, jnp.zeros((b,), bool))
+    _, (tokens, logits) = jax.lax.scan(step, init, jnp.arange(num_tokens))
+    tokens = tokens.T  # [B, N]
+    is_code = tokens < cfg.codebook_size
+    lengths = jnp.sum(jnp.cumprod(is_code.astype(jnp.int32), axis=1), axis=1)
+    return Plan(tokens, lengths, None if logits is None else jnp.swapaxes(logits, 0, 1))

@@ -1,0 +1,211 @@
+"""Stage 2: training the global motion planner (a :class:`~scemos_jax.training.state.Stage`).
+
+Batches (dicts of arrays, batch axis first; :func:`planner_batch_spec` gives the exact shapes and dtypes)::
+
+    tokens       [B, n]        int32    motion codes of the window from the trained tokenizer, ids in [0, K);
+                                        n <= max_tokens (20 for an 80-frame window). A shorter sequence is
+                                        followed by PAD (= K + 2) or END (= K + 1); all after it is ignored.
+    text_tokens  [B, S, Ct]    float32  cached frozen text-encoder token states (text_input="tokens"),
+    text_mask    [B, S]        bool     True on real text tokens (S <= max_text_tokens)
+      -- or --
+    text_pooled  [B, Ct]       float32  the pooled sentence vector (text_input="pooled")
+    image        [B, P, Ci]    float32  cached BEV patch features (P = 49 DINOv2 patches)
+    mask         [B]           bool     False on padding rows (they contribute nothing)
+
+Other keys are ignored. The targets are the codes followed by END (:func:`~scemos_jax.models.planner.
+teacher_forcing`); the loss is the mean cross-entropy over the codes and END of valid rows. The context is
+unused (pass None).
+
+RNG: ``key`` is the run's base key; the step folds in ``state.step`` and derives the named streams "dropout"
+and "cond" (classifier-free-guidance drop masks) from it, so a resumed run draws the same numbers.
+
+:class:`OptimConfig` (AdamW, linear warm-up then cosine decay, global-norm clipping, weight decay on dense
+kernels only) is shared with the refiner stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from scemos_jax.models.planner import MotionPlanner, PlannerConfig, check_text, planner_loss, teacher_forcing
+from scemos_jax.training.state import TrainState
+
+STREAMS = {"dropout": 1, "cond": 2}  # named RNG streams, folded into the per-step key
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with linear warm-up from 0 to ``lr`` over ``warmup_steps``, then cosine decay to
+    ``lr * final_lr_ratio`` at ``total_steps``; gradients clipped to global norm ``clip_norm`` (0: off).
+    Weight decay applies to dense/conv kernels only (not biases, norms, embeddings, null vectors)."""
+
+    lr: float = 2e-4
+    warmup_steps: int = 1000
+    total_steps: int = 100_000
+    final_lr_ratio: float = 0.01
+    weight_decay: float = 0.01
+    b1: float = 0.9
+    b2: float = 0.99
+    clip_norm: float = 1.0
+
+    def __post_init__(self):
+        if not self.lr > 0 or self.warmup_steps < 0 or self.total_steps <= self.warmup_steps:
+            raise ValueError(
+                f"OptimConfig: need lr > 0 and 0 <= warmup_steps < total_steps, got lr={self.lr}, "
+                f"warmup_steps={self.warmup_steps}, total_steps={self.total_steps}"
+            )
+        if self.weight_decay < 0 or self.clip_norm < 0 or not 0 <= self.final_lr_ratio <= 1:
+            raise ValueError(f"OptimConfig: invalid settings {self}")
+
+    def schedule(self) -> optax.Schedule:
+        """Learning rate as a function of the update count (jittable; float32)."""
+        lr, warm, total = self.lr, self.warmup_steps, self.total_steps
+        final = lr * self.final_lr_ratio
+
+        def fn(count):
+            # written out (not optax.warmup_cosine_decay_schedule) to cast the int32 count explicitly: the
+            # project runs under jax_numpy_dtype_promotion="strict"
+            c = jnp.asarray(count).astype(jnp.float32)
+            progress = jnp.clip((c - warm) / (total - warm), 0.0, 1.0)
+            decayed = final + (lr - final) * 0.5 * (1.0 + jnp.cos(jnp.pi * progress))
+            return jnp.where(c < warm, lr * c / max(warm, 1), decayed)
+
+        return fn
+
+    def make(self) -> optax.GradientTransformation:
+        opt = optax.adamw(self.schedule(), self.b1, self.b2, weight_decay=self.weight_decay, mask=decay_mask)
+        return optax.chain(optax.clip_by_global_norm(self.clip_norm), opt) if self.clip_norm else opt
+
+
+def decay_mask(params):
+    """True on the leaves named "kernel" (dense and conv weights), False elsewhere."""
+    flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(params))
+    return flax.traverse_util.unflatten_dict({k: k[-1] == "kernel" for k in flat})
+
+
+def planner_batch_spec(cfg: PlannerConfig, batch_size: int, num_tokens: int | None = None,
+                       text_len: int | None = None) -> dict[str, jax.ShapeDtypeStruct]:  # fmt: skip
+    """Shapes and dtypes of a planner batch (see the module docstring); ``num_tokens`` defaults to max_tokens,
+    ``text_len`` to max_text_tokens."""
+    n = cfg.max_tokens if num_tokens is None else int(num_tokens)
+    s = cfg.max_text_tokens if text_len is None else int(text_len)
+    b = int(batch_size)
+    spec = {"tokens": jax.ShapeDtypeStruct((b, n), jnp.int32)}
+    if cfg.text_input == "tokens":
+        spec["text_tokens"] = jax.ShapeDtypeStruct((b, s, cfg.text_dim), jnp.float32)
+        spec["text_mask"] = jax.ShapeDtypeStruct((b, s), jnp.bool_)
+    else:
+        spec["text_pooled"] = jax.ShapeDtypeStruct((b, cfg.text_dim), jnp.float32)
+    spec["image"] = jax.ShapeDtypeStruct((b, cfg.image_patches, cfg.image_dim), jnp.float32)
+    spec["mask"] = jax.ShapeDtypeStruct((b,), jnp.bool_)
+    return spec
+
+
+def check_planner_batch(cfg: PlannerConfig, batch: dict, where: str = "planner batch") -> None:
+    """Raises ValueError naming ``where`` and the key when a batch does not match :func:`planner_batch_spec`."""
+    need = ["tokens", "image"] + (["text_tokens", "text_mask"] if cfg.text_input == "tokens" else ["text_pooled"])
+    missing = [k for k in need if k not in batch]
+    if missing:
+        raise ValueError(f"{where}: missing {missing} (text_input={cfg.text_input!r}); has {sorted(batch)}")
+    tok = batch["tokens"]
+    if tok.ndim != 2 or not 1 <= tok.shape[1] <= cfg.max_tokens:
+        raise ValueError(f"{where}: 'tokens' must be [B, n] with 1 <= n <= {cfg.max_tokens}, got {tuple(tok.shape)}")
+    if not jnp.issubdtype(tok.dtype, jnp.integer):
+        raise ValueError(f"{where}: 'tokens' must be integer codes, got {tok.dtype}")
+    text = batch["text_tokens"] if cfg.text_input == "tokens" else batch["text_pooled"]
+    check_text(cfg, text, batch.get("text_mask"), batch["image"], where)
+    if text.shape[0] != tok.shape[0]:
+        raise ValueError(f"{where}: {tok.shape[0]} token rows but {text.shape[0]} text rows")
+    if "mask" in batch and tuple(batch["mask"].shape) != (tok.shape[0],):
+        raise ValueError(f"{where}: 'mask' must be [{tok.shape[0]}], got {tuple(batch['mask'].shape)}")
+
+
+def batch_text(cfg: PlannerConfig, batch: dict):
+    """(text, text_mask) of a batch as the planner takes them (text_mask None with pooled text)."""
+    if cfg.text_input == "tokens":
+        return jnp.asarray(batch["text_tokens"], jnp.float32), jnp.asarray(batch["text_mask"], jnp.bool_)
+    return jnp.asarray(batch["text_pooled"], jnp.float32), None
+
+
+class PlannerStage:
+    """Pure functions to train the planner; holds only static settings (safe to close over in jit)."""
+
+    name = "planner"
+
+    def __init__(self, cfg: PlannerConfig, optim: OptimConfig | None = None):
+        self.cfg = cfg
+        self.optim = OptimConfig() if optim is None else optim
+        self.model = MotionPlanner(cfg)
+
+    def _inputs(self, batch: dict):
+        check_planner_batch(self.cfg, batch)
+        inputs, targets, weights, _ = teacher_forcing(batch["tokens"], self.cfg)
+        mask = batch.get("mask")
+        if mask is not None:
+            weights = weights * jnp.asarray(mask, jnp.float32)[:, None]
+        text, text_mask = batch_text(self.cfg, batch)
+        return inputs, targets, weights, text, text_mask, jnp.asarray(batch["image"], jnp.float32)
+
+    def init_state(self, key: jax.Array, batch: dict, context: Any = None) -> TrainState:
+        """Fresh parameters and optimiser state; ``batch`` only fixes the shapes."""
+        inputs, _, _, text, text_mask, image = self._inputs(batch)
+        init = jax.jit(lambda k: self.model.init({"params": k}, inputs, text, text_mask, image))
+        params = init(key)["params"]
+        return TrainState.create(params, self.optim.make())
+
+    def train_step(self, state: TrainState, batch: dict, key: jax.Array, context: Any = None):
+        """One optimisation step (teacher forcing with dropout and CFG dropping); pure and jittable."""
+        inputs, targets, weights, text, text_mask, image = self._inputs(batch)
+        key = jax.random.fold_in(key, state.step)
+        dropout_key = jax.random.fold_in(key, STREAMS["dropout"])
+        cond_key = jax.random.fold_in(key, STREAMS["cond"])
+
+        def loss_fn(params):
+            logits = self.model.apply(
+                {"params": params}, inputs, text, text_mask, image, train=True, cond_key=cond_key,
+                rngs={"dropout": dropout_key},
+            )  # fmt: skip
+            return planner_loss(logits, targets, weights)
+
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        # optax's Adam bias correction computes float ** int32, which strict dtype promotion (the tests'
+        # setting) rejects; the update itself is dtype-clean.
+        with jax.numpy_dtype_promotion("standard"):
+            new_state = state.apply_gradients(grads)
+        metrics = {
+            **metrics,
+            "grad_norm": optax.tree.norm(grads),
+            "lr": jnp.asarray(self.optim.schedule()(state.step), jnp.float32),
+        }
+        return new_state, metrics
+
+    def eval_step(self, params, batch: dict) -> dict:
+        """Teacher-forced loss/accuracy without dropout or CFG dropping (jittable)."""
+        inputs, targets, weights, text, text_mask, image = self._inputs(batch)
+        logits = self.model.apply({"params": params}, inputs, text, text_mask, image)
+        return planner_loss(logits, targets, weights)[1]
+
+
+def random_planner_batch(cfg: PlannerConfig, batch_size: int, seed: int = 0, text_len: int | None = None) -> dict:
+    """A batch of the spec's shapes with random contents (NumPy), for smoke runs and shape checks."""
+    rng = np.random.default_rng(seed)
+    spec = planner_batch_spec(cfg, batch_size, text_len=text_len)
+    out = {}
+    for k, s in spec.items():
+        if k == "tokens":
+            out[k] = rng.integers(0, cfg.codebook_size, s.shape).astype(np.int32)
+        elif k in ("mask",):
+            out[k] = np.ones(s.shape, bool)
+        elif k == "text_mask":
+            lengths = rng.integers(1, s.shape[1] + 1, s.shape[0])
+            out[k] = np.arange(s.shape[1])[None] < lengths[:, None]
+        else:
+            out[k] = rng.standard_normal(s.shape).astype(np.float32)
+    return out

@@ -1,0 +1,314 @@
+"""The motion planner: KV-cached decoding = full recomputation, guidance, causality, CFG dropping, one compile,
+and a tiny training run that memorises its sequences."""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from scemos_jax.models.planner import (
+    MotionPlanner,
+    PlannerConfig,
+    generate,
+    sample_drop_masks,
+    teacher_forcing,
+)
+from scemos_jax.training.planner_stage import (
+    OptimConfig,
+    PlannerStage,
+    check_planner_batch,
+    planner_batch_spec,
+    random_planner_batch,
+)
+
+B, S = 3, 7
+
+
+def tiny(**kw):
+    base = dict(num_layers=2, num_heads=4, width=32, codebook_size=16, max_tokens=6, text_dim=12, image_dim=10,
+                image_patches=5, max_text_tokens=S, dropout=0.0)  # fmt: skip
+    return PlannerConfig(**{**base, **kw})
+
+
+def inputs(cfg, seed=0, b=B):
+    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+    if cfg.text_input == "tokens":
+        text = jax.random.normal(k1, (b, S, cfg.text_dim))
+        mask = jnp.arange(S)[None] < jnp.asarray([3, 7, 1, 5, 2, 6][:b])[:, None]
+    else:
+        text, mask = jax.random.normal(k1, (b, cfg.text_dim)), None
+    return text, mask, jax.random.normal(k2, (b, cfg.image_patches, cfg.image_dim))
+
+
+def init(cfg, seed=0):
+    """The model and random parameters drawn on the host with the init's shapes (a jitted flax init costs
+    seconds of XLA compilation per config on CPU; the tests only need generic weights): kernels ~ N(0, 1/fan_in),
+    norm scales ~ 1 + N(0, 0.1^2), everything else ~ N(0, 0.1^2)."""
+    m = MotionPlanner(cfg)
+    text, mask, image = inputs(cfg)
+    shapes = jax.eval_shape(lambda k: m.init(k, jnp.zeros((B, 2), jnp.int32), text, mask, image), jax.random.key(0))
+    rng = np.random.default_rng(seed)
+
+    def draw(path, s):
+        name = jax.tree_util.keystr(path)
+        x = rng.standard_normal(s.shape).astype(np.float32)
+        if name.endswith("['kernel']"):
+            fan_in = s.shape[0] if "qkv" in name else np.prod(s.shape[:-1])  # qkv: [W, 3, H, D]
+            return jnp.asarray(x / np.sqrt(fan_in))
+        return jnp.asarray(1.0 + 0.1 * x if name.endswith("['scale']") else 0.1 * x)
+
+    return m, jax.tree_util.tree_map_with_path(draw, shapes["params"])
+
+
+@partial(jax.jit, static_argnums=0)
+def forward(m, params, toks, text, mask, image, drop_text=None, drop_image=None):
+    return m.apply({"params": params}, toks, text, mask, image, drop_text=drop_text, drop_image=drop_image)
+
+
+def full_decode(m, params, text, mask, image, n, scale=None, drop=None):
+    """Reference decoder without a cache: each step re-runs the whole forward pass on the sequence so far
+    (right-padded with PAD to n inputs, so that it compiles once; causality, tested below, makes the padding
+    irrelevant) and greedily appends the argmax of the last real position."""
+    cfg = m.cfg
+    b = image.shape[0]
+    seq = np.full((b, n), cfg.pad_id, np.int32)
+    seq[:, 0] = cfg.start_id
+    toks, logits = [], []
+    done = np.zeros(b, bool)
+    for t in range(n):
+
+        def run(d, t=t):
+            return np.asarray(forward(m, params, seq, text, mask, image, *[jnp.full((b,), d)] * 2)[:, t])
+
+        if scale is None:
+            lg = run(bool(drop))
+        else:
+            u = run(True)
+            lg = u + scale * (run(False) - u)
+        masked = lg.copy()
+        masked[:, [cfg.start_id, cfg.pad_id]] = -np.inf
+        nxt = np.where(done, cfg.pad_id, masked.argmax(-1))
+        done |= nxt == cfg.end_id
+        toks.append(nxt)
+        logits.append(lg)
+        if t + 1 < n:
+            seq[:, t + 1] = nxt
+    return np.stack(toks, 1), np.stack(logits, 1)
+
+
+CONDS = [("prefix", "tokens"), ("prefix", "pooled"), ("concat", "tokens")]  # concat + pooled: a subset of these
+
+
+@pytest.mark.parametrize("conditioning,text_input", CONDS)
+def test_kv_cache_equals_full_recompute(conditioning, text_input):
+    cfg = tiny(conditioning=conditioning, text_input=text_input)
+    m, params = init(cfg)
+    text, mask, image = inputs(cfg, seed=1)
+    n = cfg.max_tokens + 1
+    # guided decoding runs the conditional and the unconditional rows through the cache (None: see the
+    # guidance-scale test)
+    for scale in (2.5,):
+        plan = generate(m, params, text, image, jax.random.PRNGKey(0), text_mask=mask, num_tokens=n,
+                        guidance_scale=scale, return_logits=True)  # fmt: skip
+        ref_tok, ref_logits = full_decode(m, params, text, mask, image, n, scale)
+        np.testing.assert_array_equal(np.asarray(plan.tokens), ref_tok)
+        np.testing.assert_allclose(np.asarray(plan.logits), ref_logits, atol=1e-5, rtol=1e-5)
+        assert plan.tokens.shape == (B, n) and plan.tokens.dtype == jnp.int32
+        # the sequences differ between prompts (the conditioning reaches the logits)
+        assert len({tuple(r) for r in ref_tok.tolist()}) > 1
+
+
+def test_guidance_scale_one_is_conditional_and_zero_is_unconditional():
+    cfg = tiny()
+    m, params = init(cfg)
+    text, mask, image = inputs(cfg, seed=2)
+    key = jax.random.PRNGKey(0)
+    cond = generate(m, params, text, image, key, text_mask=mask, return_logits=True)
+    one = generate(m, params, text, image, key, text_mask=mask, guidance_scale=1.0, return_logits=True)
+    np.testing.assert_array_equal(np.asarray(one.tokens), np.asarray(cond.tokens))
+    np.testing.assert_allclose(np.asarray(one.logits), np.asarray(cond.logits), atol=1e-5)
+    zero = generate(m, params, text, image, key, text_mask=mask, guidance_scale=0.0, return_logits=True)
+    ref_tok, ref_logits = full_decode(m, params, text, mask, image, cfg.max_tokens, drop=True)
+    np.testing.assert_array_equal(np.asarray(zero.tokens), ref_tok)
+    np.testing.assert_allclose(np.asarray(zero.logits), ref_logits, atol=1e-5)
+    # unconditional: all prompts give the same plan, and another prompt changes nothing
+    other_text, other_mask, other_image = inputs(cfg, seed=3)
+    zero2 = generate(m, params, other_text, other_image, key, text_mask=other_mask, guidance_scale=0.0)
+    np.testing.assert_array_equal(np.asarray(zero2.tokens), np.asarray(zero.tokens))
+    assert (np.asarray(zero.tokens) == np.asarray(zero.tokens)[:1]).all()
+    assert not np.array_equal(np.asarray(zero.tokens), np.asarray(cond.tokens))
+
+
+def test_decode_traced_once_for_new_prompts():
+    cfg = tiny()
+    m, params = init(cfg)
+    events = []
+
+    def listen(event, duration, **kw):
+        if kw.get("fun_name") in ("_planner_decode", "jit(_planner_decode)"):
+            events.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        text, mask, image = inputs(cfg, seed=10, b=2)
+        kw = dict(text_mask=mask, num_tokens=5, guidance_scale=2.0, greedy=False, top_k=4)
+        generate(m, params, text, image, jax.random.PRNGKey(0), **kw)
+        traces = events.count("/jax/core/compile/jaxpr_trace_duration")
+        compiles = events.count("/jax/core/compile/backend_compile_duration")
+        assert traces == 1 and compiles == 1
+        for seed in (11, 12):  # new prompts, scale, temperature, key, and a fresh module object: no retrace
+            text, mask, image = inputs(cfg, seed=seed, b=2)
+            kw.update(text_mask=mask, guidance_scale=float(seed))
+            generate(MotionPlanner(cfg), params, text, image, jax.random.PRNGKey(seed), temperature=0.5, **kw)
+        assert events.count("/jax/core/compile/jaxpr_trace_duration") == 1
+        assert events.count("/jax/core/compile/backend_compile_duration") == 1
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def test_sampling_controls():
+    cfg = tiny()
+    m, params = init(cfg)
+    text, mask, image = inputs(cfg, seed=4)
+    a = generate(m, params, text, image, jax.random.PRNGKey(1), text_mask=mask, greedy=False, top_k=1)
+    g = generate(m, params, text, image, jax.random.PRNGKey(1), text_mask=mask)
+    np.testing.assert_array_equal(np.asarray(a.tokens), np.asarray(g.tokens))  # top-1 sampling is greedy
+    draws = [generate(m, params, text, image, jax.random.PRNGKey(k), text_mask=mask, greedy=False,
+                      temperature=5.0, allow_end=False).tokens for k in range(3)]  # fmt: skip
+    assert not all(np.array_equal(draws[0], d) for d in draws[1:])
+    for d in draws:  # never START/PAD/END when END is forbidden: exactly num_tokens codes
+        assert (np.asarray(d) < cfg.codebook_size).all()
+    with pytest.raises(ValueError, match="num_tokens"):
+        generate(m, params, text, image, jax.random.PRNGKey(0), text_mask=mask, num_tokens=cfg.max_tokens + 2)
+
+
+def test_end_token_then_padding_and_lengths():
+    cfg = tiny()
+    m, params = init(cfg)
+    text, mask, image = inputs(cfg, seed=5)
+    params = jax.tree.map(jnp.copy, params)
+    # a huge negative / positive END bias: END never / always wins
+    bias = params["head"]["bias"].at[cfg.end_id].set(-1e4)
+    params["head"]["bias"] = bias
+    plan = generate(m, params, text, image, jax.random.PRNGKey(0), text_mask=mask)
+    assert (np.asarray(plan.lengths) == cfg.max_tokens).all()  # END never wins
+    params["head"]["bias"] = bias.at[cfg.end_id].set(1e4)
+    plan = generate(m, params, text, image, jax.random.PRNGKey(0), text_mask=mask)
+    np.testing.assert_array_equal(np.asarray(plan.lengths), 0)
+    np.testing.assert_array_equal(np.asarray(plan.tokens)[:, 0], cfg.end_id)
+    np.testing.assert_array_equal(np.asarray(plan.tokens)[:, 1:], cfg.pad_id)
+
+
+@pytest.mark.parametrize("conditioning", ["prefix", "concat"])
+def test_causality_and_text_padding(conditioning):
+    cfg = tiny(conditioning=conditioning)
+    m, params = init(cfg)
+    text, mask, image = inputs(cfg)
+    toks = jax.random.randint(jax.random.PRNGKey(3), (B, cfg.num_positions), 0, cfg.codebook_size)
+    base = forward(m, params, toks, text, mask, image)
+    assert base.shape == (B, cfg.num_positions, cfg.vocab_size)
+    for t in (1, 3, cfg.num_positions - 1):
+        other = forward(m, params, toks.at[:, t].set((toks[:, t] + 1) % cfg.codebook_size), text, mask, image)
+        np.testing.assert_allclose(np.asarray(other[:, :t]), np.asarray(base[:, :t]), atol=1e-6)
+        assert np.abs(np.asarray(other[:, t:]) - np.asarray(base[:, t:])).max() > 1e-3
+    # features under text_mask=False never matter
+    noise = jax.random.normal(jax.random.PRNGKey(9), text.shape)
+    padded = forward(m, params, toks, jnp.where(mask[..., None], text, noise), mask, image)
+    np.testing.assert_allclose(np.asarray(padded), np.asarray(base), atol=1e-5)
+
+
+@pytest.mark.parametrize("conditioning", ["prefix", "concat"])
+def test_cfg_dropping_replaces_the_conditioning(conditioning):
+    cfg = tiny(conditioning=conditioning, cond_drop_prob=0.3, text_drop_prob=0.3, image_drop_prob=0.3)
+    m, params = init(cfg)
+    text, mask, image = inputs(cfg, seed=0)
+    text2, mask2, image2 = inputs(cfg, seed=1)  # other prompts, other text lengths
+    toks = jnp.full((B, 3), 2, jnp.int32).at[:, 0].set(cfg.start_id)
+    run = lambda t, mk, im, dt, di: np.asarray(  # noqa: E731
+        forward(m, params, toks, t, mk, im, jnp.full((B,), dt), jnp.full((B,), di))
+    )
+    # a dropped condition does not depend on its input; a kept one does
+    np.testing.assert_allclose(run(text, mask, image, True, False), run(text2, mask2, image, True, False), atol=1e-6)
+    np.testing.assert_allclose(run(text, mask, image, False, True), run(text, mask, image2, False, True), atol=1e-6)
+    np.testing.assert_allclose(run(text, mask, image, True, True), run(text2, mask2, image2, True, True), atol=1e-6)
+    assert np.abs(run(text, mask, image, False, False) - run(text2, mask2, image, False, False)).max() > 1e-3
+    assert np.abs(run(text, mask, image, False, False) - run(text, mask, image2, False, False)).max() > 1e-3
+    assert np.abs(run(text, mask, image, True, False) - run(text, mask, image, False, False)).max() > 1e-3
+    # the training path draws its masks from the explicit key and applies exactly them
+    bb = 64
+    big = lambda a: None if a is None else jnp.concatenate([a] * (-(-bb // B)))[:bb]  # noqa: E731
+    t, mk, im, tk = big(text), big(mask), big(image), big(toks)
+    key = jax.random.PRNGKey(4)
+    dt, di = sample_drop_masks(cfg, key, bb)
+    dt_np, di_np = np.asarray(dt), np.asarray(di)
+    assert dt_np.any() and (~dt_np).any() and di_np.any() and (~di_np).any() and (dt_np != di_np).any()
+    sampled = jax.jit(lambda p: m.apply({"params": p}, tk, t, mk, im, train=True, cond_key=key,
+                                        rngs={"dropout": key}))(params)  # fmt: skip
+    explicit = forward(m, params, tk, t, mk, im, dt, di)
+    np.testing.assert_allclose(np.asarray(sampled), np.asarray(explicit), atol=1e-6)
+    # drop rates: about cond + (1 - cond) * own
+    rate = np.asarray(sample_drop_masks(cfg, jax.random.PRNGKey(0), 20000)[0]).mean()
+    assert abs(rate - (0.3 + 0.7 * 0.3)) < 0.02
+
+
+def test_teacher_forcing_targets():
+    cfg = tiny()
+    end, pad, start = cfg.end_id, cfg.pad_id, cfg.start_id
+    assert (start, end, pad, cfg.vocab_size) == (16, 17, 18, 19)
+    tokens = np.array([[1, 2, 3, 4], [5, 6, pad, pad], [7, end, 8, 9]], np.int32)
+    inp, tgt, w, lengths = teacher_forcing(tokens, cfg)
+    np.testing.assert_array_equal(lengths, [4, 2, 1])
+    np.testing.assert_array_equal(tgt, [[1, 2, 3, 4, end], [5, 6, end, pad, pad], [7, end, pad, pad, pad]])
+    np.testing.assert_array_equal(inp, [[start, 1, 2, 3, 4], [start, 5, 6, end, pad], [start, 7, end, pad, pad]])
+    np.testing.assert_array_equal(w, [[1, 1, 1, 1, 1], [1, 1, 1, 0, 0], [1, 1, 0, 0, 0]])
+    with pytest.raises(ValueError, match="max_tokens"):
+        teacher_forcing(np.zeros((1, cfg.max_tokens + 1), np.int32), cfg)
+
+
+def test_batch_spec_and_validation():
+    cfg = tiny()
+    spec = planner_batch_spec(cfg, 4)
+    assert spec["tokens"].shape == (4, 6) and spec["tokens"].dtype == jnp.int32
+    assert spec["text_tokens"].shape == (4, S, 12) and spec["text_mask"].dtype == jnp.bool_
+    assert spec["image"].shape == (4, 5, 10) and spec["mask"].shape == (4,)
+    assert "text_pooled" in planner_batch_spec(tiny(text_input="pooled"), 2)
+    batch = random_planner_batch(cfg, 4)
+    assert {k: (v.shape, v.dtype) for k, v in batch.items()} == {k: (s.shape, s.dtype) for k, s in spec.items()}
+    check_planner_batch(cfg, batch)
+    with pytest.raises(ValueError, match="image"):
+        check_planner_batch(cfg, {**batch, "image": batch["image"][:, :4]})
+    with pytest.raises(ValueError, match="text_mask"):
+        check_planner_batch(cfg, {**batch, "text_mask": batch["text_mask"][:, :3]})
+    with pytest.raises(ValueError, match=r"missing \['text_pooled'\]"):
+        check_planner_batch(tiny(text_input="pooled"), batch)
+    with pytest.raises(ValueError, match="conditioning"):
+        tiny(conditioning="cross")
+
+
+def test_training_memorises_sequences():
+    """150 steps on 4 fixed sequences with distinct prompts: the loss falls from ~log(V) to ~0 and
+    greedy decoding of each prompt reproduces its own sequence followed by END."""
+    cfg = tiny(dropout=0.0, cond_drop_prob=0.0)
+    stage = PlannerStage(cfg, OptimConfig(lr=5e-3, warmup_steps=10, total_steps=150, weight_decay=0.0))
+    batch = random_planner_batch(cfg, 4, seed=1)
+    batch["tokens"] = np.array([[1, 2, 3, 4, 5, 6], [6, 5, 4, 3, 2, 1], [7, 7, 8, 8, 9, 9], [0, 15, 0, 15, 0, 15]],
+                               np.int32)  # fmt: skip
+    key = jax.random.PRNGKey(0)
+    state = stage.init_state(key, batch, None)
+    step = jax.jit(stage.train_step)
+    losses = []
+    for _ in range(150):
+        state, metrics = step(state, batch, key, None)
+        losses.append(metrics["loss"])
+    losses = np.asarray(losses)  # loss of the parameters before each update (no dropout, no CFG dropping)
+    assert losses[0] > 2.0  # ~log(19) = 2.94 at init
+    assert losses[-1] < 0.05 and float(metrics["accuracy"]) == 1.0
+    assert float(metrics["lr"]) < 5e-3 * 0.05  # cosine decay near its end
+    assert int(state.step) == 150
+    plan = generate(stage.model, state.params, batch["text_tokens"], batch["image"], key,
+                    text_mask=batch["text_mask"], num_tokens=cfg.max_tokens + 1)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(plan.tokens)[:, : cfg.max_tokens], batch["tokens"])
+    np.testing.assert_array_equal(np.asarray(plan.tokens)[:, -1], cfg.end_id)
+    np.testing.assert_array_equal(np.asarray(plan.lengths), cfg.max_tokens)
