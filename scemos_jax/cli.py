@@ -81,6 +81,63 @@ def cmd_data_show(args) -> int:
     return 0
 
 
+def cmd_data_prepare(args) -> int:
+    from scemos_jax.data.format import load_dataset
+    from scemos_jax.features.cache import prepare
+    from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
+
+    ds = load_dataset(args.dir)
+    image = make_image_encoder(args.image_encoder)
+    text = make_text_encoder(args.text_encoder, tokenizer=args.tokenizer)
+    render = {"resolution": args.resolution, "spp": args.spp}
+    summary = prepare(ds, image_encoder=image, text_encoder=text, cell=args.view_cell, render_opts=render)
+    for k, v in summary.items():
+        print(f"{k:>14}: {v}")
+    return 0
+
+
+def cmd_data_show_bev(args) -> int:
+    from scemos_jax.scene.bev import show_bev
+
+    show_bev(args.dir, args.scene, args.at, args.out, resolution=args.resolution, spp=args.spp)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_encoders_export(args) -> int:
+    from scemos_jax.features.export import export_main
+
+    opts = {"image_size": args.image_size} if args.kind == "dinov2" else {"max_length": args.max_length}
+    out = export_main(args.kind, args.src, args.out, **opts)
+    print(f"wrote {out} (verified against torch)")
+    return 0
+
+
+# Stages ``scemos train`` / ``scemos eval`` know: name -> "module:function" (imported when used).
+# train: f(config_spec | None, workdir, overrides, progress=...) -> exit status
+# eval:  f(workdir, split, batch_size=..., progress=...) -> printed summary
+TRAIN_STAGES = {"tokenizer": "scemos_jax.training.tokenizer_run:train_tokenizer_main"}
+EVAL_STAGES = {"tokenizer": "scemos_jax.evaluation.tokenizer_eval:eval_tokenizer_main"}
+
+
+def _resolve(target: str):
+    import importlib
+
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def cmd_train(args) -> int:
+    fn = _resolve(TRAIN_STAGES[args.stage])
+    return int(fn(args.config, args.workdir, list(args.overrides), progress=not args.no_progress))
+
+
+def cmd_eval(args) -> int:
+    fn = _resolve(EVAL_STAGES[args.stage])
+    fn(args.workdir, args.split, batch_size=args.batch_size, progress=not args.no_progress)
+    return 0
+
+
 def cmd_demo(args) -> int:
     from scemos_jax.demo import DemoConfig, run_demo
 
@@ -117,12 +174,62 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--every", type=int, default=2, help="GIF: draw one frame of every N")
     q.set_defaults(func=cmd_data_show)
 
+    q = data.add_parser("prepare", help="height rasters, BEV view features and text features (cached, resumable)")
+    q.add_argument("dir", type=Path)
+    q.add_argument("--image-encoder", type=Path, default=None, help="DINOv2 ONNX file (default: built-in stand-in)")
+    q.add_argument("--text-encoder", type=Path, default=None, help="T5 ONNX file (default: MiniLM-L3, offline)")
+    q.add_argument("--tokenizer", type=Path, default=None, help="tokenizer.json of --text-encoder")
+    q.add_argument("--view-cell", type=float, default=0.5, help="one BEV view per visited cell of this size (m)")
+    q.add_argument("--resolution", type=int, default=224)
+    q.add_argument("--spp", type=int, default=16)
+    q.set_defaults(func=cmd_data_prepare)
+
+    q = data.add_parser("show-bev", help="render the bird's-eye view of a scene for a character at x,z")
+    q.add_argument("dir", type=Path)
+    q.add_argument("--scene", required=True)
+    q.add_argument("--at", required=True, type=lambda t: _floats(t, 2, "--at"), help="x,z in metres")
+    q.add_argument("--out", type=Path, required=True)
+    q.add_argument("--resolution", type=int, default=224)
+    q.add_argument("--spp", type=int, default=16)
+    q.set_defaults(func=cmd_data_show_bev)
+
     q = data.add_parser("import-trumans", help="convert a TRUMANS release folder into a scemos dataset")
     q.add_argument("--root", type=Path, required=True, help="the TRUMANS folder (human_pose.npy, Action/, ...)")
     q.add_argument("--out", type=Path, required=True)
     q.add_argument("--source-fps", type=float, default=30.0, help="frame rate of the release's motion arrays")
     q.add_argument("--overwrite", action="store_true")
     q.set_defaults(func=cmd_import_trumans)
+    enc = sub.add_parser("encoders", help="frozen encoders").add_subparsers(dest="enc_command", required=True)
+    q = enc.add_parser("export", help="export a local Hugging Face DINOv2 or T5 encoder to ONNX (needs torch)")
+    q.add_argument("kind", choices=("dinov2", "t5"))
+    q.add_argument("--from", dest="src", type=Path, required=True, help="local Hugging Face model folder")
+    q.add_argument("--out", type=Path, required=True)
+    q.add_argument("--image-size", type=int, default=98, help="dinov2: fixed input size (98 -> 7x7 patches)")
+    q.add_argument("--max-length", type=int, default=32, help="t5: fixed token length")
+    q.set_defaults(func=cmd_encoders_export)
+
+
+    q = sub.add_parser(
+        "train",
+        help="train a stage; re-running the same command continues from the latest checkpoint",
+        description="Train a stage from an experiment config. Extra --config.KEY=VALUE arguments override "
+        "config fields (e.g. --config.train.steps=1000 --config.data.path=DIR). Without --config the run "
+        "in --workdir is resumed with its saved config.json.",
+    )
+    q.add_argument("stage", choices=sorted(TRAIN_STAGES))
+    q.add_argument("--config", default=None, help="experiments/<stage>/<name>.py[:arg]")
+    q.add_argument("--workdir", type=Path, required=True, help="run folder: config.json, checkpoints/, logs/")
+    q.add_argument("--no-progress", action="store_true", help="no progress bar")
+    q.set_defaults(func=cmd_train, accepts_overrides=True)
+
+    q = sub.add_parser("eval", help="evaluate a trained stage on a split (JSON in the workdir + a markdown row)")
+    q.add_argument("stage", choices=sorted(EVAL_STAGES))
+    q.add_argument("--workdir", type=Path, required=True)
+    q.add_argument("--split", default="test", choices=("train", "val", "test"))
+    q.add_argument("--batch-size", type=int, default=None, help="windows per batch (default: the config's eval size)")
+    q.add_argument("--no-progress", action="store_true")
+    q.set_defaults(func=cmd_eval)
+
     q = sub.add_parser("demo", help="the main job end to end on the built-in synthetic world")
     q.add_argument("--out", type=Path, default=Path("demo_out"))
     q.add_argument("--seed", type=int, default=0)
@@ -131,7 +238,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        # only `train` takes --config.KEY=VALUE overrides; anything else unknown is an error as usual
+        bad = [a for a in extra if not (getattr(args, "accepts_overrides", False) and a.startswith("--config."))]
+        if bad:
+            parser.error(f"unrecognized arguments: {' '.join(bad)}")
+    args.overrides = extra
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, FileExistsError, KeyError) as e:

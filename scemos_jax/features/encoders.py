@@ -346,7 +346,7 @@ def builtin_image_encoder(dim: int = 64, image_size: int = DEFAULT_IMAGE_SIZE, b
     """The stand-in image encoder (no pretrained weights): deterministic patch statistics, ``[B, 49, dim]``."""
     log.warning(
         "image encoder: using the built-in stand-in %s (patch colour/edge statistics), not DINOv2; "
-        "export a DINOv2 model (scemos export dinov2) for the paper's features",
+        "export a DINOv2 model (scemos encoders export dinov2) for the paper's features",
         BUILTIN_IMAGE_NAME,
     )
     return ImageEncoder(
