@@ -7,7 +7,7 @@
         key.json                          encoder id, max length, the texts in Dataset.texts order
         tokens.npy [T, S, C] float16, mask.npy [T, S] bool, pooled.npy [T, C] float32
     views/<key>/                          BEV renders' image features
-        key.json                          image encoder id, render settings id, view cell size
+        key.json                          image encoder id, render settings (id and options), view cell size
         views.json                        per view: scene, cell (ix, iz), render point (x, z), camera
         features.npy [V, 49, C] float32   image features per view
         images/<scene>.png                one example render per scene, for inspection
@@ -178,7 +178,7 @@ def prepare_views(
     render_opts = dict(render_opts or {})
     render_id = bev.bev_settings_id(**render_opts)
     folder = view_cache_dir(ds, encoder, render_id, cell)
-    key = {"encoder": encoder.id, "render": render_id, "cell": cell}
+    key = {"encoder": encoder.id, "render": render_id, "cell": cell, "render_opts": render_opts}
     if (folder / "key.json").exists():
         return load_view_cache(ds, encoder.id, render_id, cell)
     cells = visited_cells(ds, cell)
