@@ -1,0 +1,354 @@
+"""The generation loop (paper Sec. 3.4): text and scene in, motion out.
+
+For each 80-frame segment:
+1. render the bird's-eye view of the scene for the character's current position (scemos_jax/scene/bev.py)
+   and encode it with the frozen image encoder, plus the pose channels (scemos_jax/data/planner_data.py);
+2. plan the segment's motion tokens with the planner from the text and image features (greedy argmax as the
+   paper, or temperature/top-k sampling; classifier-free guidance scale);
+3. decode the tokens *causally*, token by token: token i's heightmap is sampled where the body stands at the
+   last frame of token i-1, decoded from the tokens so far (token 0: at the segment's start). This runs as one
+   jitted ``lax.fori_loop`` on the device; the decoder's causality guarantees that frames already decoded do
+   not change when a later heightmap is added;
+4. refine the root trajectory with the refiner (it predicts the root from the local joint features);
+5. continue the next segment from the last frame's position and heading, with a fresh view.
+
+A *run folder* holds the three trained stages as sub-folders ``tokenizer/``, ``planner/`` and ``refiner/``
+(each a training workdir). :class:`Generator` loads them once; :meth:`Generator.generate` is the Python API
+that ``scemos generate`` calls. The scene is a scene id of the training dataset or a mesh file (PLY/OBJ,
+metres, y up) of the user's; for a mesh file the height raster is computed on the fly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from scemos_jax import motion
+from scemos_jax import rotations as R
+from scemos_jax.models.tokenizer import denormalize, sample_scene_cue, token_cue_frames, token_cue_points
+
+
+class GenerationError(ValueError):
+    """Bad generation input (prompt, run folder, scene, start pose); the message says which and why."""
+
+
+# ------------------------------------------------------------------------------------------ causal decoding
+
+
+def make_causal_decoder(stage):
+    """A jitted ``decode(state, indices [B, n], start [B, 3], scene [B], context) -> (features [B, N, D]
+    normalised, cue_xz [B, n, 2], cue_heading [B, n])`` that re-samples each token's scene cue where the
+    decoded body stands at the last frame of the previous token. Compiles once per shape."""
+    cfg = stage.cfg
+    n, down = cfg.num_tokens, cfg.frames_per_token
+
+    def decode(state, indices, start, scene, context):
+        b = indices.shape[0]
+        xz = jnp.zeros((b, n, 2), jnp.float32).at[:, 0].set(start[:, :2])
+        heading = jnp.zeros((b, n), jnp.float32).at[:, 0].set(start[:, 2])
+        if cfg.scene == "none":
+            return stage.decode_tokens(state, indices, None), xz, heading
+
+        def cues_of(xz, heading):
+            return sample_scene_cue(cfg, context, scene, xz, heading)
+
+        def body(i, carry):
+            xz, heading = carry
+            feats = stage.decode_tokens(state, indices, cues_of(xz, heading))
+            raw = denormalize(feats, context["norm_mean"], context["norm_std"])
+            pxz, ph = token_cue_points(raw, start, down)  # entry i+1: last frame of token i, already final
+            nxt = jax.lax.dynamic_slice_in_dim(pxz, i + 1, 1, axis=1)
+            nh = jax.lax.dynamic_slice_in_dim(ph, i + 1, 1, axis=1)
+            xz = jax.lax.dynamic_update_slice_in_dim(xz, nxt, i + 1, axis=1)
+            heading = jax.lax.dynamic_update_slice_in_dim(heading, nh, i + 1, axis=1)
+            return xz, heading
+
+        xz, heading = jax.lax.fori_loop(0, n - 1, body, (xz, heading))
+        return stage.decode_tokens(state, indices, cues_of(xz, heading)), xz, heading
+
+    return jax.jit(decode)
+
+
+# ----------------------------------------------------------------------------------------------- scenes
+
+
+@dataclasses.dataclass
+class Scene:
+    """A scene to generate in: mesh, optional metadata, its height raster as a one-scene stack."""
+
+    name: str
+    mesh: object
+    meta: object  # SceneMeta or None
+    stack: object  # RasterStack with one scene
+    floor_min: tuple[float, float]
+    floor_max: tuple[float, float]
+
+    def check_start(self, x: float, z: float, margin: float = 0.2) -> None:
+        lo, hi = self.floor_min, self.floor_max
+        if not (lo[0] + margin <= x <= hi[0] - margin and lo[1] + margin <= z <= hi[1] - margin):
+            raise GenerationError(
+                f"start position ({x:.2f}, {z:.2f}) is outside the room {self.name!r}: its floor spans x "
+                f"{lo[0]:.2f}..{hi[0]:.2f}, z {lo[1]:.2f}..{hi[1]:.2f} (keep {margin} m from the walls)"
+            )
+
+
+def load_scene(scene: str | Path, dataset=None, raster_cell: float = 0.02) -> Scene:
+    """A dataset scene (by id) or a mesh file; the mesh's floor extent bounds the valid start positions."""
+    from scemos_jax.scene.mesh import load_scene_mesh
+    from scemos_jax.scene.meta import load_scene_meta
+    from scemos_jax.scene.raster import RasterStack, compute_height_raster, scene_raster
+
+    if dataset is not None and str(scene) in dataset.scene_index:
+        sid = str(scene)
+        path = dataset.scene_mesh_path(sid)
+        meta = dataset.scene_meta(sid)
+        cache = dataset.root / "cache" / "rasters" / f"{sid}.raster-{raster_cell * 1000:g}mm.npz"
+        raster = scene_raster(path, raster_cell, cache=cache)
+        mesh = load_scene_mesh(path)
+        return Scene(sid, mesh, meta, RasterStack.from_rasters([raster], [sid]), meta.floor_min, meta.floor_max)
+    path = Path(scene)
+    if not path.suffix:
+        have = ", ".join(dataset.scene_ids[:5]) if dataset is not None else ""
+        raise GenerationError(f"{scene!r} is neither a scene of the run's dataset ({have}, ...) nor a mesh file")
+    mesh = load_scene_mesh(path)  # SceneMeshError (a ValueError) names the file
+    meta_path = path.with_suffix(".json")
+    meta = load_scene_meta(meta_path) if meta_path.exists() else None
+    raster = compute_height_raster(mesh, raster_cell, source=str(path))
+    if meta is not None:
+        lo, hi = meta.floor_min, meta.floor_max
+    else:
+        b = np.asarray(mesh.bounds)
+        lo, hi = (float(b[0, 0]), float(b[0, 2])), (float(b[1, 0]), float(b[1, 2]))
+    return Scene(path.stem, mesh, meta, RasterStack.from_rasters([raster], [path.stem]), lo, hi)
+
+
+# ------------------------------------------------------------------------------------------- generator
+
+
+@dataclasses.dataclass
+class GenerationResult:
+    """A generated motion (world frame, metres, 20 fps)."""
+
+    positions: np.ndarray  # [T, 22, 3]
+    rotations: np.ndarray  # [T, 22, 4] quaternions (w, x, y, z): joint 0 global, others local
+    contacts: np.ndarray  # [T, 4]
+    tokens: np.ndarray  # [S, n] planned tokens per segment
+    starts: np.ndarray  # [S, 3] start pose (x, z, heading) of each segment
+    text: str
+    scene: str
+    timings: dict  # seconds per stage, summed over segments
+    bev: list  # the rendered view of each segment, uint8 [H, W, 3]
+    fps: int = motion.FPS
+
+    def save(self, out: str | Path, scene: Scene | None = None, gif: bool = True) -> dict[str, str]:
+        """Writes motion.npz, motion.bvh, bev_<s>.png and (with the scene) motion.gif into ``out``."""
+        from PIL import Image
+
+        from scemos_jax import bvh, viz
+        from scemos_jax.io import atomic_path, write_json, write_npz
+
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        files = {}
+        write_npz(out / "motion.npz", positions=self.positions, rotations=self.rotations, contacts=self.contacts,
+                  tokens=self.tokens, starts=self.starts, fps=np.int32(self.fps))  # fmt: skip
+        files["npz"] = str(out / "motion.npz")
+        bvh.write_bvh(out / "motion.bvh", self.rotations, self.positions[:, 0], fps=self.fps)
+        files["bvh"] = str(out / "motion.bvh")
+        for s, img in enumerate(self.bev):
+            with atomic_path(out / f"bev_{s:02d}.png", ".png") as tmp:
+                Image.fromarray(img).save(tmp, format="PNG")
+        if gif and scene is not None:
+            viz.animate(scene.mesh, scene.meta, self.positions, out / "motion.gif", every=2, caption=self.text)
+            files["gif"] = str(out / "motion.gif")
+        write_json(out / "generation.json", {"text": self.text, "scene": self.scene, "frames": len(self.positions),
+                                             "segments": len(self.tokens), "starts": self.starts.tolist(),
+                                             "timings_s": self.timings, "files": files})  # fmt: skip
+        return files
+
+
+class Generator:
+    """The three trained stages of a run folder, loaded once, plus the frozen encoders."""
+
+    def __init__(self, run: str | Path, *, image_encoder=None, text_encoder=None):
+        from scemos_jax.training.planner_run import load_planner
+        from scemos_jax.training.refiner_run import load_refiner
+        from scemos_jax.training.restore import load_tokenizer
+
+        run = Path(run)
+        if not run.is_dir():
+            raise GenerationError(f"{run}: run folder not found")
+        for part in ("tokenizer", "planner", "refiner"):
+            if not (run / part / "config.json").exists():
+                raise GenerationError(
+                    f"{run}: not a complete run folder: {run / part / 'config.json'} is missing (train it with "
+                    f"`scemos train {part} --workdir {run / part} --config ...`)"
+                )
+        self.run = run
+        self.tok_stage, self.tok_state, _, _, self.dataset = load_tokenizer(run / "tokenizer")
+        if self.tok_stage.cfg.scene == "voxel":
+            raise GenerationError(f"{run / 'tokenizer'}: generation supports heightmap and scene-agnostic tokenizers")
+        self.raster_cell = float(self.tok_stage.encoder_ids["scene"].get("cell", 0.02))
+        self.plan_stage, self.plan_state, _ = load_planner(run / "planner")
+        self.ref_stage, self.ref_state, _, _, _ = load_refiner(run / "refiner", dataset=self.dataset)
+        ids = self.plan_stage.encoder_ids
+        self.render_opts = dict(ids["image"].get("render_opts") or {})
+        self.image_encoder, self.text_encoder = self._encoders(image_encoder, text_encoder)
+        self._decode = make_causal_decoder(self.tok_stage)
+        self._refine = jax.jit(self.ref_stage.refine)
+
+    def _encoders(self, image_encoder, text_encoder):
+        from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
+
+        image_encoder = image_encoder or make_image_encoder(None)
+        text_encoder = text_encoder or make_text_encoder(None)
+        ids = self.plan_stage.encoder_ids
+        for kind, want, enc in (("image", ids["image"]["encoder"], image_encoder), ("text", ids["text"], text_encoder)):
+            if want != enc.id:
+                raise GenerationError(
+                    f"{self.run / 'planner'}: trained with the {kind} encoder {want!r}, but {enc.id!r} is given; "
+                    f"pass the same --{kind}-encoder file"
+                )
+        return image_encoder, text_encoder
+
+    def plan(self, text_features, image, key, *, guidance, temperature, top_k, greedy) -> np.ndarray:
+        """Motion token indices [1, n] of one segment (always n codes: END is not allowed mid-motion)."""
+        from scemos_jax.models.planner import generate as planner_generate
+
+        cfg = self.plan_stage.cfg
+        if cfg.text_input == "tokens":
+            text, mask = jnp.asarray(text_features.tokens, jnp.float32), jnp.asarray(text_features.mask)
+        else:
+            text, mask = jnp.asarray(text_features.pooled, jnp.float32), None
+        plan = planner_generate(
+            self.plan_stage.model, self.plan_state.params, text, jnp.asarray(image, jnp.float32), key,
+            text_mask=mask, num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
+            top_k=top_k, greedy=greedy, allow_end=False,
+        )  # fmt: skip
+        return np.asarray(plan.tokens)
+
+    def generate(
+        self,
+        scene: str | Path,
+        text: str,
+        *,
+        start: tuple[float, float, float] | None = None,
+        segments: int = 1,
+        seed: int = 0,
+        guidance: float | None = 2.0,
+        temperature: float = 1.0,
+        top_k: int | None = None,
+        greedy: bool = True,
+        refine: bool = True,
+    ) -> tuple[GenerationResult, Scene]:
+        """Generates ``segments`` x 80 frames for ``text`` in ``scene`` from ``start`` = (x, z, heading)."""
+        from scemos_jax.data.planner_data import image_input, pose_channels
+        from scemos_jax.scene.bev import choose_camera, render_bev
+
+        if not isinstance(text, str) or not text.strip():
+            raise GenerationError("the prompt is empty: describe the motion, e.g. 'walk to the chair and sit down'")
+        if segments < 1:
+            raise GenerationError(f"segments must be >= 1, got {segments}")
+        sc = load_scene(scene, self.dataset, self.raster_cell)
+        if start is None:
+            start = self._default_start(sc, seed)
+        x, z, h = (float(v) for v in start)
+        sc.check_start(x, z)
+        context = self.tok_stage.make_context(rasters=sc.stack)
+        timings = {"render": 0.0, "encoders": 0.0, "plan": 0.0, "decode": 0.0, "refine": 0.0}
+        t = time.perf_counter()
+        text_f = self.text_encoder.encode([text.strip()])
+        timings["encoders"] += time.perf_counter() - t
+        key = jax.random.key(seed)
+        all_pos, all_rot, all_con, tokens, starts, views = [], [], [], [], [], []
+        for s in range(segments):
+            starts.append((x, z, h))
+            t = time.perf_counter()
+            cam_opts = {k: v for k, v in self.render_opts.items() if k in ("height", "inset", "fov", "resolution")}
+            cam = choose_camera(sc.mesh, sc.meta, (x, z), **cam_opts)
+            img = render_bev(sc.mesh, sc.meta, (x, z), camera=cam, **self.render_opts)
+            timings["render"] += time.perf_counter() - t
+            t = time.perf_counter()
+            feats = self.image_encoder.encode(img[None])
+            d = np.asarray(cam.target) - np.asarray(cam.origin)
+            pose = pose_channels(np.array([[x, z, h]]), np.array([[x, z]]), np.array([math.atan2(d[0], d[2])]))
+            image = image_input(feats, pose)
+            timings["encoders"] += time.perf_counter() - t
+            t = time.perf_counter()
+            idx = self.plan(text_f, image, jax.random.fold_in(key, s), guidance=guidance, temperature=temperature,
+                            top_k=top_k, greedy=greedy)  # fmt: skip
+            timings["plan"] += time.perf_counter() - t
+            t = time.perf_counter()
+            st = jnp.asarray([[x, z, h]], jnp.float32)
+            scene0 = jnp.zeros((1,), jnp.int32)
+            out, _, _ = self._decode(self.tok_state, jnp.asarray(idx, jnp.int32), st, scene0, context)
+            out.block_until_ready()
+            timings["decode"] += time.perf_counter() - t
+            t = time.perf_counter()
+            if refine:
+                out = self._refine(self.ref_state.params, out)
+            raw = np.asarray(denormalize(out, context["norm_mean"], context["norm_std"]))[0]
+            timings["refine"] += time.perf_counter() - t
+            pos = motion.decode_world_positions(raw, np.array([x, z, h], np.float32))
+            rot = motion.decode_rotations(raw)
+            rot[:, 0] = R.yaw_matrix(np.full(len(rot), h, np.float32)) @ rot[:, 0]
+            all_pos.append(pos)
+            all_rot.append(R.matrix_to_quat(rot))
+            all_con.append((raw[:, motion.CONTACT] > 0.5).astype(np.float32))
+            tokens.append(np.asarray(idx)[0])
+            views.append(img)
+            _, heading = motion.decode_root(raw)
+            x, z = float(pos[-1, 0, 0]), float(pos[-1, 0, 2])
+            h = float(np.angle(np.exp(1j * (heading[-1] + h))))
+        result = GenerationResult(
+            positions=np.concatenate(all_pos).astype(np.float32),
+            rotations=np.concatenate(all_rot).astype(np.float32),
+            contacts=np.concatenate(all_con),
+            tokens=np.stack(tokens).astype(np.int32),
+            starts=np.asarray(starts, np.float32),
+            text=text.strip(),
+            scene=sc.name,
+            timings={k: round(v, 4) for k, v in timings.items()},
+            bev=views,
+        )
+        return result, sc
+
+    def _default_start(self, sc: Scene, seed: int) -> tuple[float, float, float]:
+        """A free floor spot: from the navigation grid when the scene has metadata, else the floor centre."""
+        if sc.meta is not None:
+            from scemos_jax.scene.navigation import FreeSpace, random_free_point
+
+            p = random_free_point(FreeSpace.from_meta(sc.meta, body_radius=0.33), np.random.default_rng(seed))
+            return float(p[0]), float(p[1]), 0.0
+        return (sc.floor_min[0] + sc.floor_max[0]) / 2, (sc.floor_min[1] + sc.floor_max[1]) / 2, 0.0
+
+
+def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guidance=2.0, temperature=1.0,
+                  top_k=None, greedy=True, image_encoder=None, text_encoder=None, tokenizer=None) -> int:  # fmt: skip
+    """What ``scemos generate`` runs; prints the written files and per-stage timings."""
+    from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
+
+    gen = Generator(
+        run,
+        image_encoder=make_image_encoder(image_encoder) if image_encoder else None,
+        text_encoder=make_text_encoder(text_encoder, tokenizer=tokenizer) if text_encoder else None,
+    )
+    result, sc = gen.generate(scene, text, start=start, segments=segments, seed=seed, guidance=guidance,
+                              temperature=temperature, top_k=top_k, greedy=greedy)  # fmt: skip
+    files = result.save(out, sc)
+    print(f"generated {len(result.positions)} frames for {result.text!r} in {result.scene}")
+    for k, v in files.items():
+        print(f"  {k:>4}: {v}")
+    print("  timings (s): " + json.dumps(result.timings))
+    return 0
+
+
+__all__ = ["GenerationError", "GenerationResult", "Generator", "generate_main", "load_scene", "make_causal_decoder",
+           "token_cue_frames"]  # fmt: skip

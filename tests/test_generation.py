@@ -1,0 +1,102 @@
+"""Generation end to end on tiny trained stages: dataset scenes, a user mesh, outputs, and clear errors."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from scemos_jax.bvh import bvh_positions
+from scemos_jax.data.world import WorldConfig, build_world
+from scemos_jax.features.cache import prepare
+from scemos_jax.generation import GenerationError, Generator
+from scemos_jax.scene.mesh import SceneMeshError
+from scemos_jax.skeleton import JOINT_NAMES
+from scemos_jax.training.planner_run import train_planner_main
+from scemos_jax.training.refiner_run import train_refiner_main
+from scemos_jax.training.tokenizer_run import train_tokenizer_main
+
+pytestmark = [pytest.mark.slow, pytest.mark.render]
+RENDER = {"resolution": 64, "spp": 4}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("gen")
+    ds = build_world(root / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8.0, 10.0)), seed=0,
+                     progress=False)  # fmt: skip
+    prepare(ds, render_opts=RENDER, progress=False)
+    data = [f"--config.data.path={ds.root}"]
+    assert (
+        train_tokenizer_main("experiments/tokenizer/ours.py:tiny", root / "run" / "tokenizer", data, progress=False)
+        == 0
+    )
+    assert train_planner_main("experiments/planner/default.py:tiny", root / "run" / "planner", [], progress=False) == 0
+    assert (
+        train_refiner_main("experiments/refiner/default.py:tiny", root / "run" / "refiner", data, progress=False) == 0
+    )
+    return root / "run", ds
+
+
+@pytest.fixture(scope="module")
+def gen(run):
+    return Generator(run[0])
+
+
+def test_generate_in_a_dataset_scene_writes_motion(gen, run, tmp_path):
+    _, ds = run
+    scene = ds.scene_ids[-1]  # the test split's scene
+    meta = ds.scene_meta(scene)
+    start = ((meta.floor_min[0] + meta.floor_max[0]) / 2, (meta.floor_min[1] + meta.floor_max[1]) / 2, 0.5)
+    result, sc = gen.generate(scene, "walk to the chair", start=start, segments=2, seed=1)
+    assert result.positions.shape == (160, 22, 3) and result.rotations.shape == (160, 22, 4)
+    assert result.tokens.shape == (2, 20) and result.tokens.max() < gen.tok_stage.cfg.codebook_size
+    np.testing.assert_allclose(result.positions[0, 0, [0, 2]], start[:2], atol=1e-4)  # starts where asked
+    # the second segment starts where the first one ended, with a fresh view
+    np.testing.assert_allclose(result.starts[1, :2], result.positions[79, 0, [0, 2]], atol=1e-4)
+    assert len(result.bev) == 2 and result.bev[0].shape == (64, 64, 3)
+    np.testing.assert_allclose(np.linalg.norm(result.rotations, axis=-1), 1.0, atol=1e-5)
+    files = result.save(tmp_path / "out", sc)
+    with np.load(files["npz"]) as z:
+        np.testing.assert_array_equal(z["positions"], result.positions)
+    assert set(files) == {"npz", "bvh", "gif"}
+    pos = bvh_positions(files["bvh"])
+    np.testing.assert_allclose(pos[:, 0], result.positions[:, 0], atol=1e-5)  # root channels = the pelvis path
+    assert json.loads((tmp_path / "out" / "generation.json").read_text())["frames"] == 160
+    # reproducible from the seed
+    again, _ = gen.generate(scene, "walk to the chair", start=start, segments=2, seed=1)
+    np.testing.assert_array_equal(again.positions, result.positions)
+
+
+def test_generate_on_a_user_mesh(gen, tmp_path):
+    floor = trimesh.creation.box(extents=(5.0, 0.1, 4.0))
+    floor.apply_translation((10.0, -0.05, 10.0))  # not a room of the dataset, elsewhere in the world
+    step = trimesh.creation.box(extents=(1.0, 0.3, 1.0))
+    step.apply_translation((11.0, 0.15, 10.0))
+    path = tmp_path / "my_room.obj"
+    trimesh.util.concatenate([floor, step]).export(path)
+    result, sc = gen.generate(path, "step up onto the platform", start=(9.0, 10.0, 1.57), seed=0)
+    assert sc.name == "my_room" and result.positions.shape == (80, 22, 3)
+    np.testing.assert_allclose(result.positions[0, 0, [0, 2]], [9.0, 10.0], atol=1e-4)
+    assert np.isfinite(result.positions).all()
+
+
+def test_clear_errors(gen, run, tmp_path):
+    _, ds = run
+    with pytest.raises(GenerationError, match="prompt is empty"):
+        gen.generate(ds.scene_ids[0], "   ")
+    with pytest.raises(GenerationError, match="outside the room"):
+        gen.generate(ds.scene_ids[0], "walk", start=(50.0, 0.0, 0.0))
+    with pytest.raises(GenerationError, match="run folder not found"):
+        Generator(tmp_path / "nowhere")
+    (tmp_path / "half" / "tokenizer").mkdir(parents=True)
+    (tmp_path / "half" / "tokenizer" / "config.json").write_text("{}")
+    with pytest.raises(GenerationError, match=r"planner/config\.json is missing"):
+        Generator(tmp_path / "half")
+    bad = tmp_path / "broken.ply"
+    bad.write_text("ply\nformat nonsense\n")
+    with pytest.raises(SceneMeshError, match=r"broken\.ply"):
+        gen.generate(bad, "walk")
+    with pytest.raises(GenerationError, match="neither a scene"):
+        gen.generate("no_such_room", "walk")
+    assert len(JOINT_NAMES) == 22
