@@ -1,7 +1,15 @@
-"""``scemos demo``: the main job end to end on the built-in synthetic world, at a size for 2 CPU cores.
+"""``scemos demo``: the whole pipeline on the built-in synthetic world, at a size for 2 CPU cores (~15 min).
 
-Steps (each is skipped when its output already exists, so an interrupted demo continues):
-1. build a small synthetic world and print ``scemos data info`` on it; draw one sequence (PNG + GIF).
+1. build a small synthetic world and print ``scemos data info`` on it; draw one sequence (PNG + GIF);
+2. prepare the scene cues: height rasters, BEV views and their features, text features;
+3. train the tokenizer, evaluate it on the test split (MPJPE, MPJVE, contact, penetration);
+4. train the planner on the tokenizer's codes, and the trajectory refiner;
+5. generate motions for a few prompts in a held-out (test) scene, naming objects that are there; write the
+   animations, and report the distance from the end of each motion to the named object.
+
+Every step resumes: a finished step is skipped (its output exists), an interrupted training run continues from
+its last checkpoint. Outputs go to ``OUT`` (default ``demo_out``): ``world/``, ``run/{tokenizer,planner,
+refiner}/``, ``generated/<k>/``, ``report.json`` and ``report.md``.
 """
 
 from __future__ import annotations
@@ -11,7 +19,9 @@ import json
 import time
 from pathlib import Path
 
-from scemos_jax.io import write_json
+import numpy as np
+
+from scemos_jax.io import write_bytes, write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -19,10 +29,49 @@ class DemoConfig:
     num_scenes: int = 8
     sequences_per_scene: int = 4
     seed: int = 0
+    tokenizer: str = "experiments/tokenizer/ours.py:cpu"
+    planner: str = "experiments/planner/default.py:demo"
+    refiner: str = "experiments/refiner/default.py:demo"
+    tokenizer_steps: int = 1000
+    planner_steps: int = 300
+    refiner_steps: int = 400
+    prompts: int = 3
 
 
 def _log(msg: str) -> None:
     print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def _last_metrics(workdir: Path) -> dict:
+    from scemos_jax.training.logging import read_metrics
+
+    recs = read_metrics(workdir / "logs")
+    return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in recs[-1].items()} if recs else {}
+
+
+def _prompts(ds, scene: str, rng: np.random.Generator, n: int) -> list[tuple[str, str]]:
+    """(prompt, object name) pairs naming furniture of ``scene``, from the world's own templates."""
+    from scemos_jax.data.texts import describe
+
+    meta = ds.scene_meta(scene)
+    furniture = [o for o in meta.objects if o.label not in ("floor", "wall")]
+    kinds = {"chair": "sit", "sofa": "sit", "stool": "sit", "platform": "step_up", "stairs": "step_up"}
+    out = []
+    for o in furniture:
+        kind = kinds.get(o.label, "walk_to")
+        out.append(
+            (describe(kind if rng.random() < 0.5 else "walk_to", rng, label=o.label, color=o.color_name), o.name)
+        )
+    rng.shuffle(out)
+    return out[:n]
+
+
+def _distance_to_object(meta, name: str, xz) -> float:
+    """Ground-plane distance (m) from a point to an object's footprint (0 inside it)."""
+    o = meta.object(name)
+    lo, hi = np.asarray(o.box_min)[[0, 2]], np.asarray(o.box_max)[[0, 2]]
+    d = np.maximum(np.maximum(lo - xz, xz - hi), 0.0)
+    return float(np.linalg.norm(d))
 
 
 def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
@@ -30,29 +79,114 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     from scemos_jax.cli import main as cli_main
     from scemos_jax.data.format import DatasetError, load_dataset
     from scemos_jax.data.world import WorldConfig, build_world
+    from scemos_jax.evaluation.tokenizer_eval import eval_path, eval_tokenizer_main
+    from scemos_jax.features.cache import prepare
+    from scemos_jax.generation import Generator
     from scemos_jax.scene.mesh import load_scene_mesh
+    from scemos_jax.training.planner_run import train_planner_main
+    from scemos_jax.training.refiner_run import train_refiner_main
+    from scemos_jax.training.tokenizer_run import train_tokenizer_main
 
+    t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report: dict = {"config": dataclasses.asdict(cfg)}
+    report: dict = {"config": dataclasses.asdict(cfg), "seconds": {}}
+
+    def timed(name, fn):
+        t = time.perf_counter()
+        r = fn()
+        report["seconds"][name] = round(time.perf_counter() - t, 1)
+        return r
+
+    # 1. the world
     data = out / "world"
-    t = time.perf_counter()
     try:
         ds = load_dataset(data)
         _log(f"using the existing world at {data}")
     except DatasetError:
-        _log(f"building the synthetic world ({cfg.num_scenes} scenes x {cfg.sequences_per_scene} sequences)")
+        _log(f"1/5 building the synthetic world ({cfg.num_scenes} scenes x {cfg.sequences_per_scene} sequences)")
         world = WorldConfig(num_scenes=cfg.num_scenes, sequences_per_scene=cfg.sequences_per_scene)
-        ds = build_world(data, world, seed=cfg.seed, overwrite=True)
-    report["world_seconds"] = round(time.perf_counter() - t, 1)
+        ds = timed("world", lambda: build_world(data, world, seed=cfg.seed, overwrite=True))
     cli_main(["data", "info", str(data)])
-
     seq = ds.sequences[0]
     mesh, meta = load_scene_mesh(ds.scene_mesh_path(seq.scene)), ds.scene_meta(seq.scene)
     pos = ds.sequence_arrays(0)["positions"]
     viz.top_view(mesh, meta, pos).save(out / "world_top.png")
     viz.animate(mesh, meta, pos, out / "world_sequence.gif", every=3, caption=seq.texts[0].text if seq.texts else None)
-    _log(f"drew {seq.id}: {out / 'world_top.png'}, {out / 'world_sequence.gif'}")
+
+    # 2. scene cues
+    _log("2/5 preparing height rasters, BEV views and text features (cached)")
+    report["prepare"] = timed("prepare", lambda: prepare(ds))
+
+    # 3-4. the three stages
+    run = out / "run"
+    d = [f"--config.data.path={data}"]
+    stages = (
+        ("tokenizer", train_tokenizer_main, cfg.tokenizer, [*d, f"--config.train.steps={cfg.tokenizer_steps}"]),
+        ("planner", train_planner_main, cfg.planner, [f"--config.train.steps={cfg.planner_steps}"]),
+        ("refiner", train_refiner_main, cfg.refiner, [*d, f"--config.train.steps={cfg.refiner_steps}"]),
+    )
+    for k, (name, fn, spec, overrides) in enumerate(stages):
+        _log(f"{3 + (k > 0)}/5 training the {name} ({spec})")
+        status = timed(f"train_{name}", lambda fn=fn, spec=spec, name=name, ov=overrides: fn(spec, run / name, ov))
+        if status != 0:
+            raise RuntimeError(f"training the {name} stopped with status {status}; run the demo again to continue")
+        report[f"{name}_final_metrics"] = _last_metrics(run / name)
+        if name == "tokenizer":
+            if not eval_path(run / name, "test").exists():
+                timed("eval_tokenizer", lambda: eval_tokenizer_main(run / "tokenizer", "test"))
+            rec = json.loads(eval_path(run / name, "test").read_text())
+            report["tokenizer_test"] = {k: rec[k] for k in rec if k not in ("config",)}
+
+    # 5. generation in a held-out scene
+    _log("5/5 generating in a held-out scene")
+    gen = Generator.load(run)
+    test_scene = next(s.id for s in ds.scenes if s.split == "test")
+    tmeta = ds.scene_meta(test_scene)
+    rng = np.random.default_rng(cfg.seed)
+    results = []
+    for k, (prompt, obj) in enumerate(_prompts(ds, test_scene, rng, cfg.prompts)):
+        t = time.perf_counter()
+        result, sc = gen.generate(test_scene, prompt, segments=2, seed=cfg.seed + k)
+        files = result.save(out / "generated" / f"{k}", sc)
+        end = result.positions[-1, 0, [0, 2]]
+        start = result.positions[0, 0, [0, 2]]
+        results.append({
+            "prompt": prompt, "scene": test_scene, "object": obj, "frames": len(result.positions),
+            "start_distance_m": round(_distance_to_object(tmeta, obj, start), 3),
+            "end_distance_m": round(_distance_to_object(tmeta, obj, end), 3),
+            "seconds": round(time.perf_counter() - t, 2), "timings_s": result.timings, "files": files,
+        })  # fmt: skip
+        _log(f"  {prompt!r}: {results[-1]['start_distance_m']} m -> {results[-1]['end_distance_m']} m from {obj}")
+    report["generation"] = results
+    report["seconds"]["total"] = round(time.perf_counter() - t0, 1)
     write_json(out / "report.json", report)
-    _log(f"report: {json.dumps(report)}")
+    write_bytes(out / "report.md", _markdown(report).encode())
+    _log(f"done in {report['seconds']['total']:.0f} s: {out / 'report.md'}")
     return report
+
+
+def _markdown(r: dict) -> str:
+    lines = ["# scemos demo report", ""]
+    lines += ["| step | seconds |", "|---|---|"] + [f"| {k} | {v} |" for k, v in r["seconds"].items()]
+    for name in ("tokenizer", "planner", "refiner"):
+        m = r.get(f"{name}_final_metrics", {})
+        shown = {k: v for k, v in m.items() if k in ("step", "loss", "rec", "mpjpe_mm", "perplexity", "accuracy",
+                                                     "pos_l1_m", "vel_l1")}  # fmt: skip
+        lines += ["", f"{name} at the end of training: " + ", ".join(f"{k} {v}" for k, v in shown.items())]
+    t = r.get("tokenizer_test", {})
+    if t:
+        lines += [
+            "",
+            "tokenizer on the test split: "
+            + ", ".join(
+                f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in t.items() if not isinstance(v, dict)
+            ),
+        ]
+    lines += ["", "| prompt | object | start distance (m) | end distance (m) |", "|---|---|---|---|"]
+    for g in r.get("generation", []):
+        lines.append(f"| {g['prompt']} | {g['object']} | {g['start_distance_m']} | {g['end_distance_m']} |")
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["DemoConfig", "run_demo"]

@@ -177,7 +177,27 @@ class GenerationResult:
 class Generator:
     """The three trained stages of a run folder, loaded once, plus the frozen encoders."""
 
-    def __init__(self, run: str | Path, *, image_encoder=None, text_encoder=None):
+    def __init__(self, tokenizer, planner, refiner, *, dataset=None, image_encoder=None, text_encoder=None,
+                 run: str | Path = "<in memory>"):  # fmt: skip
+        """``tokenizer``, ``planner``, ``refiner``: (stage, state) pairs; ``dataset``: where scene ids are looked
+        up (None: mesh files only). The planner stage's ``encoder_ids`` name the encoders its features came from."""
+        self.run = Path(run)
+        (self.tok_stage, self.tok_state), (self.plan_stage, self.plan_state) = tokenizer, planner
+        self.ref_stage, self.ref_state = refiner
+        self.dataset = dataset
+        if self.tok_stage.cfg.scene == "voxel":
+            raise GenerationError(f"{run}: generation supports heightmap and scene-agnostic tokenizers, not voxels")
+        scene_ids = getattr(self.tok_stage, "encoder_ids", {}).get("scene", {})
+        self.raster_cell = float(scene_ids.get("cell", 0.02))
+        ids = self.plan_stage.encoder_ids
+        self.render_opts = dict(ids["image"].get("render_opts") or {})
+        self.image_encoder, self.text_encoder = self._encoders(image_encoder, text_encoder)
+        self._decode = make_causal_decoder(self.tok_stage)
+        self._refine = jax.jit(self.ref_stage.refine)
+
+    @classmethod
+    def load(cls, run: str | Path, *, image_encoder=None, text_encoder=None) -> Generator:
+        """The stages of a run folder (``tokenizer/``, ``planner/``, ``refiner/``: training workdirs)."""
         from scemos_jax.training.planner_run import load_planner
         from scemos_jax.training.refiner_run import load_refiner
         from scemos_jax.training.restore import load_tokenizer
@@ -191,18 +211,11 @@ class Generator:
                     f"{run}: not a complete run folder: {run / part / 'config.json'} is missing (train it with "
                     f"`scemos train {part} --workdir {run / part} --config ...`)"
                 )
-        self.run = run
-        self.tok_stage, self.tok_state, _, _, self.dataset = load_tokenizer(run / "tokenizer")
-        if self.tok_stage.cfg.scene == "voxel":
-            raise GenerationError(f"{run / 'tokenizer'}: generation supports heightmap and scene-agnostic tokenizers")
-        self.raster_cell = float(self.tok_stage.encoder_ids["scene"].get("cell", 0.02))
-        self.plan_stage, self.plan_state, _ = load_planner(run / "planner")
-        self.ref_stage, self.ref_state, _, _, _ = load_refiner(run / "refiner", dataset=self.dataset)
-        ids = self.plan_stage.encoder_ids
-        self.render_opts = dict(ids["image"].get("render_opts") or {})
-        self.image_encoder, self.text_encoder = self._encoders(image_encoder, text_encoder)
-        self._decode = make_causal_decoder(self.tok_stage)
-        self._refine = jax.jit(self.ref_stage.refine)
+        tok_stage, tok_state, _, _, dataset = load_tokenizer(run / "tokenizer")
+        plan_stage, plan_state, _ = load_planner(run / "planner")
+        ref_stage, ref_state, _, _, _ = load_refiner(run / "refiner", dataset=dataset)
+        return cls((tok_stage, tok_state), (plan_stage, plan_state), (ref_stage, ref_state), dataset=dataset,
+                   image_encoder=image_encoder, text_encoder=text_encoder, run=run)  # fmt: skip
 
     def _encoders(self, image_encoder, text_encoder):
         from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
@@ -335,7 +348,7 @@ def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guid
     """What ``scemos generate`` runs; prints the written files and per-stage timings."""
     from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
 
-    gen = Generator(
+    gen = Generator.load(
         run,
         image_encoder=make_image_encoder(image_encoder) if image_encoder else None,
         text_encoder=make_text_encoder(text_encoder, tokenizer=tokenizer) if text_encoder else None,

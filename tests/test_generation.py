@@ -40,7 +40,7 @@ def run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def gen(run):
-    return Generator(run[0])
+    return Generator.load(run[0])
 
 
 def test_generate_in_a_dataset_scene_writes_motion(gen, run, tmp_path):
@@ -88,11 +88,11 @@ def test_clear_errors(gen, run, tmp_path):
     with pytest.raises(GenerationError, match="outside the room"):
         gen.generate(ds.scene_ids[0], "walk", start=(50.0, 0.0, 0.0))
     with pytest.raises(GenerationError, match="run folder not found"):
-        Generator(tmp_path / "nowhere")
+        Generator.load(tmp_path / "nowhere")
     (tmp_path / "half" / "tokenizer").mkdir(parents=True)
     (tmp_path / "half" / "tokenizer" / "config.json").write_text("{}")
     with pytest.raises(GenerationError, match=r"planner/config\.json is missing"):
-        Generator(tmp_path / "half")
+        Generator.load(tmp_path / "half")
     bad = tmp_path / "broken.ply"
     bad.write_text("ply\nformat nonsense\n")
     with pytest.raises(SceneMeshError, match=r"broken\.ply"):

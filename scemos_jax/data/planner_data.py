@@ -12,12 +12,17 @@ where h is the window's start heading, yaw_cam the heading (yaw about +y) of the
 at generation time, when the view is rendered exactly where the body stands; up to half a view cell in
 training, where views are rendered per cell, see scemos_jax/features/cache.py). The image input of the planner
 is ``[B, 49, C + 4]``.
+
+:class:`PlannerLoader` turns the token cache, the text cache and the view cache into the planner's training
+batches (one row per window that has a text).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from scemos_jax.data.format import DatasetError
+from scemos_jax.data.windows import STRIDE, WINDOW, WindowLoader
 from scemos_jax.rotations import rotate_y
 
 POSE_CHANNELS = 4
@@ -38,3 +43,139 @@ def image_input(view_features: np.ndarray, pose: np.ndarray) -> np.ndarray:
     b, p, _ = view_features.shape
     tiled = np.broadcast_to(pose[:, None, :], (b, p, pose.shape[-1]))
     return np.concatenate([np.asarray(view_features, np.float32), tiled], axis=-1)
+
+
+# ------------------------------------------------------------------------------------------------- loader
+
+
+def window_starts(ds, windows: np.ndarray) -> np.ndarray:
+    """Start poses [W, 3] float32 (x0, z0, heading0; world metres / radians) of windows [W, >=2] (seq, start).
+
+    The same numbers as the ``start`` of :func:`~scemos_jax.data.windows.window_features` (``motion.start_pose``
+    of the first frame), computed from the first frames alone."""
+    from scemos_jax.motion import start_pose
+    from scemos_jax.rotations import quat_to_rot6d
+
+    windows = np.asarray(windows, np.int64)
+    offsets = np.asarray([s.offset for s in ds.sequences], np.int64)
+    first = offsets[windows[:, 0]] + windows[:, 1]  # [W]
+    pos = np.asarray(ds.positions[first])[:, None]  # [W, 1, J, 3]
+    rot = quat_to_rot6d(np.asarray(ds.rotations[first])).astype(np.float32)[:, None]  # [W, 1, J, 6]
+    return np.asarray(start_pose(pos, rot), np.float32).reshape(-1, 3)
+
+
+def window_views(ds, views, windows: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(view rows [W] int64 into ``views.features``, pose channels [W, 4] float32) of windows with start poses.
+
+    The view is the one of the cell under the window's first-frame root (``ViewCache.view_of`` at (x0, z0));
+    the pose channels are :func:`pose_channels` of the start pose against that view's render point and camera."""
+    scene_ids = [ds.sequences[int(si)].scene for si in np.asarray(windows)[:, 0]]
+    rows = views.view_of(scene_ids, starts[:, :2])
+    view_xz = np.asarray([[views.views[int(r)]["x"], views.views[int(r)]["z"]] for r in rows], np.float64)
+    view_xz = view_xz.reshape(-1, 2)
+    return rows, pose_channels(starts, view_xz, views.camera_yaw(rows))
+
+
+class PlannerLoader(WindowLoader):
+    """Fixed-shape planner batches (scemos_jax/training/planner_stage.py) over the split's windows that have a
+    text, in a seeded order, with the saveable position of :class:`~scemos_jax.data.windows.WindowLoader`.
+
+    Args:
+      ds: the dataset; ``split``, ``length``, ``stride`` select ``window_index(ds, split, length, stride)``.
+      tokens: [W, n] int32 motion codes of *every* window of that index, in its order (the token cache,
+        ``scemos_jax.training.planner_run.split_tokens``).
+      text: the dataset's :class:`~scemos_jax.features.cache.TextCache`; ``text_input`` "tokens" gives
+        ``text_tokens`` + ``text_mask``, "pooled" gives ``text_pooled`` (PlannerConfig.text_input).
+      views: the dataset's :class:`~scemos_jax.features.cache.ViewCache`.
+      batch_size, seed, shuffle, drop_remainder, repeat: as WindowLoader.
+
+    Windows without text (text index -1) are left out: the planner learns p(tokens | text, scene). Batches::
+
+        tokens       [B, n]         int32    codes of the window
+        text_tokens  [B, S, Ct]     float32  text-encoder token states     (text_input="tokens")
+        text_mask    [B, S]         bool     True on real text tokens      (text_input="tokens")
+        text_pooled  [B, Ct]        float32  pooled sentence vector        (text_input="pooled")
+        image        [B, P, Ci + 4] float32  view features + pose channels (planner_data.image_input)
+        start        [B, 3]         float32  (x0, z0, heading0) of the window, world metres / radians
+        scene        [B]            int32    index into Dataset.scene_ids
+        text         [B]            int32    index into Dataset.texts (always >= 0 here)
+        view         [B]            int32    row of ViewCache.features
+        window       [B]            int32    row of window_index(ds, split, length, stride) (= of ``tokens``)
+        mask         [B]            bool     False for padding rows (only in a last, partial batch)
+
+    ``self.windows`` are the kept (text) windows [W', 3] and ``self.rows`` [W'] their rows in the full index.
+    """
+
+    def __init__(
+        self,
+        ds,
+        split: str,
+        batch_size: int,
+        *,
+        tokens: np.ndarray,
+        text,
+        views,
+        text_input: str = "tokens",
+        seed: int = 0,
+        length: int = WINDOW,
+        stride: int = STRIDE,
+        shuffle: bool = True,
+        drop_remainder: bool = True,
+        repeat: bool = True,
+    ):
+        if text_input not in ("tokens", "pooled"):
+            raise ValueError(f"PlannerLoader: text_input must be 'tokens' or 'pooled', got {text_input!r}")
+        super().__init__(
+            ds, split, batch_size, seed=seed, length=length, stride=stride, shuffle=shuffle,
+            drop_remainder=drop_remainder, repeat=repeat, normalize=False,
+        )  # fmt: skip
+        all_windows = self.windows
+        tokens = np.asarray(tokens)
+        if tokens.ndim != 2 or len(tokens) != len(all_windows) or not np.issubdtype(tokens.dtype, np.integer):
+            raise ValueError(
+                f"{ds.root}: the token array must be [W, n] integers for the {len(all_windows)} windows of split "
+                f"{split!r} (length {length}, stride {stride}), got {tokens.dtype}{list(tokens.shape)}"
+            )
+        if len(text.pooled) != len(ds.texts):
+            raise ValueError(f"{ds.root}: the text cache has {len(text.pooled)} rows for {len(ds.texts)} texts")
+        # the parent indexed every window; keep the text ones (the position and the epoch order count these)
+        rows = np.flatnonzero(all_windows[:, 2] >= 0)
+        n = len(rows)
+        self.batches_per_epoch = n // self.batch_size if drop_remainder else -(-n // self.batch_size)
+        if self.batches_per_epoch == 0:
+            raise DatasetError(
+                f"{ds.root}: split {split!r} has {n} windows with a text of {len(all_windows)} "
+                f"(length {length}, stride {stride}), fewer than one batch of {batch_size}"
+            )
+        self.rows = rows
+        self.windows = all_windows[rows]
+        self.tokens = tokens[rows].astype(np.int32)
+        self.text_cache, self.view_cache, self.text_input = text, views, text_input
+        self.starts = window_starts(ds, self.windows)
+        self.view_rows, self.pose = window_views(ds, views, self.windows, self.starts)
+
+    def batch(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        """The batch of kept windows ``idx`` (indices into ``self.windows``), padded to the batch size."""
+        idx = np.asarray(idx, np.int64)
+        valid = len(idx)
+        pad = self.batch_size - valid
+        idx_full = np.concatenate([idx, np.repeat(idx[:1], pad)]) if pad else idx
+        w = self.windows[idx_full]
+        tid = w[:, 2]
+        vrow = self.view_rows[idx_full]
+        out = {"tokens": self.tokens[idx_full]}
+        if self.text_input == "tokens":
+            out["text_tokens"] = np.asarray(self.text_cache.tokens[tid], np.float32)
+            out["text_mask"] = np.asarray(self.text_cache.mask[tid], bool)
+        else:
+            out["text_pooled"] = np.asarray(self.text_cache.pooled[tid], np.float32)
+        out["image"] = image_input(self.view_cache.features[vrow], self.pose[idx_full])
+        out.update(
+            start=self.starts[idx_full],
+            scene=self._scene_of_seq[w[:, 0]],
+            text=tid.astype(np.int32),
+            view=vrow.astype(np.int32),
+            window=self.rows[idx_full].astype(np.int32),
+            mask=np.arange(self.batch_size) < valid,
+        )
+        return out

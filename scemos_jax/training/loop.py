@@ -452,6 +452,7 @@ def train(stage: Stage, **kwargs) -> TrainResult:
 # --------------------------------------------------------------------------------------------------------------
 StageFactory = Callable[[ConfigDict, Any], tuple[Stage, Any]]
 EvalFactory = Callable[[ConfigDict, Any, Stage, Any], EvalFn]
+LoaderFactory = Callable[[ConfigDict, Any], Iterator]
 
 
 def _require(config: ConfigDict, keys: Sequence[str], source: str) -> None:
@@ -470,6 +471,7 @@ def train_main(
     overrides: Sequence[str] = (),
     *,
     eval_factory: EvalFactory | None = None,
+    loader_factory: LoaderFactory | None = None,
     progress: bool = True,
     mesh: jax.sharding.Mesh | None = None,
 ) -> int:
@@ -477,9 +479,11 @@ def train_main(
 
     Loads the config (``FILE[:arg]``, or ``DIR/config.json`` when resuming without ``--config``), applies the
     overrides, opens ``config.data.path``, builds the training WindowLoader from ``config.data`` /
-    ``config.train``, calls ``stage_factory(config, dataset) -> (stage, context)`` (and ``eval_factory(config,
-    dataset, stage, context) -> eval_fn`` when given) and trains for ``config.train.steps`` steps. A stage
-    attribute ``encoder_ids`` (JSON-able) is stored in the checkpoints and must match on resume.
+    ``config.train`` (or calls ``loader_factory(config, dataset)`` for another loader with the same
+    ``state_dict``/``load_state_dict`` contract, e.g. the planner's), calls ``stage_factory(config, dataset) ->
+    (stage, context)`` (and ``eval_factory(config, dataset, stage, context) -> eval_fn`` when given) and trains
+    for ``config.train.steps`` steps. A stage attribute ``encoder_ids`` (JSON-able) is stored in the checkpoints
+    and must match on resume.
 
     Returns the exit status: 0 when done, 128 + signal number when interrupted (checkpoint saved; run the same
     command to continue), 3 on a non-finite metric (message on stderr).
@@ -499,10 +503,14 @@ def train_main(
     if not config.data.path:
         raise ConfigError(f"{source}: data.path is empty; set it in the config or pass --config.data.path=DIR")
     ds = load_dataset(config.data.path)
-    loader = WindowLoader(
-        ds, config.data.split, config.train.batch_size, seed=config.train.seed, length=config.data.window,
-        stride=config.data.stride, shuffle=True, drop_remainder=True, repeat=True, normalize=config.data.normalize,
-    )  # fmt: skip
+    if loader_factory is not None:
+        loader = loader_factory(config, ds)
+    else:
+        loader = WindowLoader(
+            ds, config.data.split, config.train.batch_size, seed=config.train.seed, length=config.data.window,
+            stride=config.data.stride, shuffle=True, drop_remainder=True, repeat=True,
+            normalize=config.data.normalize,
+        )  # fmt: skip
     stage, context = stage_factory(config, ds)
     eval_fn = eval_factory(config, ds, stage, context) if eval_factory is not None else None
     encoders = getattr(stage, "encoder_ids", None)

@@ -1,0 +1,95 @@
+"""End-to-end generation latency for 80 frames at the paper's model sizes, per stage (CPU or GPU).
+
+    .venv/bin/python benchmarks/bench_generation.py [--repeats 3] [--segments 1]
+
+Stages: BEV render (Mitsuba), frozen encoders (image + text, ONNX Runtime), planning (8 layers x 512, 20
+tokens, classifier-free guidance, KV cache), causal decoding with a heightmap re-sampled per token (tokenizer
+width 512, K = 1024 x 512), trajectory refinement. Weights are random (latency does not depend on them); the
+first call compiles and is not counted. The paper reports ~8 s per 80 frames on a V100; the floor here is 2 s
+on 2 CPU cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+def build(tmp: Path):
+    from scemos_jax import motion
+    from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
+    from scemos_jax.generation import Generator
+    from scemos_jax.models.planner import PlannerConfig
+    from scemos_jax.models.refiner import RefinerConfig
+    from scemos_jax.models.tokenizer import TokenizerConfig
+    from scemos_jax.scene.raster import RasterStack, compute_height_raster
+    from scemos_jax.scene.rooms import generate_room
+    from scemos_jax.training.planner_stage import PlannerStage, random_planner_batch
+    from scemos_jax.training.refiner_stage import RefinerStage, refiner_context
+    from scemos_jax.training.tokenizer_stage import TokenizerStage
+
+    room = generate_room(3, "bench_room")
+    ply, _ = room.save(tmp)
+    image_enc, text_enc = make_image_encoder(None), make_text_encoder(None)
+    norm = motion.Normalizer(np.zeros(motion.FEATURE_DIM, np.float32), np.full(motion.FEATURE_DIM, 0.05, np.float32))
+    key = jax.random.key(0)
+
+    tok = TokenizerStage(TokenizerConfig(), norm)  # paper size: width 512, K = 1024 codes of 512
+    stack = RasterStack.from_rasters([compute_height_raster(room.mesh, 0.02)], ["bench_room"])
+    ctx = tok.make_context(rasters=stack)
+    batch = {"features": np.zeros((1, 80, motion.FEATURE_DIM), np.float32), "start": np.zeros((1, 3), np.float32),
+             "scene": np.zeros((1,), np.int32), "mask": np.ones((1,), bool)}  # fmt: skip
+    tok_state = tok.init_state(key, batch, ctx)
+    tok.encoder_ids = {"scene": {"kind": "heightmap", "cell": 0.02}}
+
+    pcfg = PlannerConfig(text_dim=text_enc.feature_dim, image_dim=image_enc.feature_dim + 4)  # 8 x 8 x 512
+    plan = PlannerStage(pcfg)
+    plan_state = plan.init_state(key, random_planner_batch(pcfg, 1, text_len=32))
+    plan.encoder_ids = {"text": text_enc.id, "image": {"encoder": image_enc.id, "render_opts": {}}}
+
+    ref = RefinerStage(RefinerConfig())
+    ref_state = ref.init_state(key, {"features": batch["features"]}, refiner_context(norm))
+    gen = Generator((tok, tok_state), (plan, plan_state), (ref, ref_state), image_encoder=image_enc,
+                    text_encoder=text_enc)  # fmt: skip
+    params = {
+        "tokenizer": sum(x.size for x in jax.tree.leaves(tok_state.params)),
+        "planner": sum(x.size for x in jax.tree.leaves(plan_state.params)),
+        "refiner": sum(x.size for x in jax.tree.leaves(ref_state.params)),
+    }
+    return gen, ply, room.meta, params
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--segments", type=int, default=1)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        gen, ply, meta, params = build(Path(tmp))
+        print(f"device: {jax.devices()[0].platform} x{jax.device_count()}; parameters: {params}")
+        x = (meta.floor_min[0] + meta.floor_max[0]) / 2
+        z = (meta.floor_min[1] + meta.floor_max[1]) / 2
+        t = time.perf_counter()
+        gen.generate(ply, "walk to the chair and sit down", start=(x, z, 0.0), segments=args.segments)
+        print(f"first call (compiles): {time.perf_counter() - t:.1f} s")
+        runs = []
+        for r in range(args.repeats):
+            t = time.perf_counter()
+            result, _ = gen.generate(ply, "walk to the chair and sit down", start=(x, z, 0.0), segments=args.segments,
+                                     seed=r)  # fmt: skip
+            runs.append((time.perf_counter() - t, result.timings))
+    total = min(r[0] for r in runs)
+    best = min(runs, key=lambda r: r[0])[1]
+    frames = 80 * args.segments
+    stages = ", ".join(f"{k} {v:.3f}" for k, v in best.items())
+    print(f"{frames} frames end to end: {total:.2f} s (best of {args.repeats}); per stage (s): {stages}")
+    print(f"per 80 frames: {total / args.segments:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
