@@ -116,7 +116,11 @@ def cmd_encoders_export(args) -> int:
 # Stages ``scemos train`` / ``scemos eval`` know: name -> "module:function" (imported when used).
 # train: f(config_spec | None, workdir, overrides, progress=...) -> exit status
 # eval:  f(workdir, split, batch_size=..., progress=...) -> printed summary
-TRAIN_STAGES = {"tokenizer": "scemos_jax.training.tokenizer_run:train_tokenizer_main"}
+TRAIN_STAGES = {
+    "tokenizer": "scemos_jax.training.tokenizer_run:train_tokenizer_main",
+    "planner": "scemos_jax.training.planner_run:train_planner_main",
+    "refiner": "scemos_jax.training.refiner_run:train_refiner_main",
+}
 EVAL_STAGES = {"tokenizer": "scemos_jax.evaluation.tokenizer_eval:eval_tokenizer_main"}
 
 
@@ -136,6 +140,16 @@ def cmd_eval(args) -> int:
     fn = _resolve(EVAL_STAGES[args.stage])
     fn(args.workdir, args.split, batch_size=args.batch_size, progress=not args.no_progress)
     return 0
+
+
+def cmd_generate(args) -> int:
+    from scemos_jax.generation import generate_main
+
+    return generate_main(
+        args.run, args.scene, args.text, args.out, start=args.start, segments=args.segments, seed=args.seed,
+        guidance=args.guidance, temperature=args.temperature, top_k=args.top_k, greedy=not args.sample,
+        image_encoder=args.image_encoder, text_encoder=args.text_encoder, tokenizer=args.tokenizer,
+    )  # fmt: skip
 
 
 def cmd_demo(args) -> int:
@@ -208,7 +222,6 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--max-length", type=int, default=32, help="t5: fixed token length")
     q.set_defaults(func=cmd_encoders_export)
 
-
     q = sub.add_parser(
         "train",
         help="train a stage; re-running the same command continues from the latest checkpoint",
@@ -229,6 +242,23 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--batch-size", type=int, default=None, help="windows per batch (default: the config's eval size)")
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=cmd_eval)
+
+    q = sub.add_parser("generate", help="text + scene -> motion (npz, BVH, GIF) with a trained run folder")
+    q.add_argument("--run", type=Path, required=True, help="folder with tokenizer/, planner/, refiner/ runs")
+    q.add_argument("--scene", required=True, help="a scene id of the run's dataset, or a mesh file (PLY/OBJ)")
+    q.add_argument("--text", required=True)
+    q.add_argument("--start", type=lambda t: _floats(t, 3, "--start"), default=None, help="x,z,heading (m, rad)")
+    q.add_argument("--segments", type=int, default=1, help="80-frame segments, each planned from a fresh view")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--guidance", type=float, default=2.0, help="classifier-free guidance scale (1: conditional)")
+    q.add_argument("--sample", action="store_true", help="sample tokens instead of argmax (the paper)")
+    q.add_argument("--temperature", type=float, default=1.0)
+    q.add_argument("--top-k", type=int, default=None)
+    q.add_argument("--image-encoder", type=Path, default=None, help="the DINOv2 ONNX file the run was trained with")
+    q.add_argument("--text-encoder", type=Path, default=None, help="the T5 ONNX file the run was trained with")
+    q.add_argument("--tokenizer", type=Path, default=None)
+    q.add_argument("--out", type=Path, required=True)
+    q.set_defaults(func=cmd_generate)
 
     q = sub.add_parser("demo", help="the main job end to end on the built-in synthetic world")
     q.add_argument("--out", type=Path, default=Path("demo_out"))

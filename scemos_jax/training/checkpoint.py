@@ -177,16 +177,3 @@ class Checkpointer:
     def __exit__(self, *exc) -> None:
         self.close()
 
-
-def restore_stage(workdir: str | Path, stage: Any, batch: dict, context: Any = None, step: int | None = None):
-    """(state, meta) of a stage's run folder: the latest (or ``step``) checkpoint under ``workdir/checkpoints``,
-    restored into the structure that ``stage.init_state`` builds for ``batch`` (shapes only: nothing is
-    initialised). The stage must be built from the run's own config (``workdir/config.json``)."""
-    folder = Path(workdir) / "checkpoints"
-    if not folder.is_dir():
-        raise CheckpointError(f"{workdir}: no checkpoints folder; is it a training run folder?")
-    abstract = jax.eval_shape(stage.init_state, jax.random.key(0), batch, context)
-    with Checkpointer(folder) as ckpt:
-        if ckpt.latest_step() is None:
-            raise CheckpointError(f"{folder}: no complete checkpoint yet")
-        return ckpt.restore(abstract_like(abstract, jax.sharding.SingleDeviceSharding(jax.devices()[0])), step)
