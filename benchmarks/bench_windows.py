@@ -44,7 +44,8 @@ def main() -> None:
         b = next(ld)
     dt = time.perf_counter() - t
     assert b["features"].shape == (args.batch, 80, 268)
-    print(f"windows/s at batch {args.batch}: {args.batches * args.batch / dt:,.0f} ({dt / args.batches * 1e3:.1f} ms/batch)")
+    rate = args.batches * args.batch / dt
+    print(f"windows/s at batch {args.batch}: {rate:,.0f} ({dt / args.batches * 1e3:.1f} ms/batch)")
 
 
 if __name__ == "__main__":

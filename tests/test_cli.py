@@ -1,8 +1,8 @@
 """The scemos command: data info output and user-facing errors."""
 
 import pytest
-
 from helpers import write_walk_dataset
+
 from scemos_jax.cli import main
 
 

@@ -2,9 +2,9 @@
 
 import numpy as np
 import trimesh
+from helpers import gait
 from PIL import Image
 
-from helpers import gait
 from scemos_jax import viz
 from scemos_jax.scene.meta import SceneMeta, SceneObject
 
