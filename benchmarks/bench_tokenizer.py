@@ -1,0 +1,107 @@
+"""Tokenizer training speed: jitted train steps per second (heightmap sampling inside the step included).
+
+    .venv/bin/python benchmarks/bench_tokenizer.py [--sizes paper,cpu,tiny] [--variant full] [--steps N]
+
+Sizes are those of ``experiments/tokenizer/common.py``: ``paper`` (K = 1024 codes of dim 512, width 512,
+80 frames, batch 128), ``cpu`` (the README experiment: width 128, K = 256, batch 32) and ``tiny``. The batch is
+random normalised features with start poses inside a stack of 24 synthetic 8 x 6 m height rasters (2 cm cells,
+the size of the synthetic world's rooms), so the heightmap gathers touch realistic amounts of memory. The step is
+jitted once with state donation (as the training loop does); the first call (compile) is timed separately, then
+``--steps`` calls (default: 3 for paper, 20 otherwise) are timed after one warm-up call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, for experiments/
+
+from experiments.tokenizer.common import experiment_config
+from scemos_jax import motion
+from scemos_jax.scene.raster import HeightRaster, RasterStack
+from scemos_jax.training.tokenizer_run import optim_config, tokenizer_config
+from scemos_jax.training.tokenizer_stage import TokenizerStage
+
+
+def synthetic_inputs(cfg, batch_size: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    rasters = []
+    for _ in range(24):
+        h = np.zeros((300, 400), np.float32)
+        for _ in range(6):  # a few boxes (furniture) on the floor
+            r, c = rng.integers(0, 260), rng.integers(0, 360)
+            h[r : r + 40, c : c + 40] = rng.uniform(0.2, 0.9)
+        rasters.append(HeightRaster(h, (-4.0, -3.0), 0.02, outside=2.5))
+    stack = RasterStack.from_rasters(rasters)
+    norm = motion.Normalizer(
+        np.zeros(motion.FEATURE_DIM, np.float32), np.full(motion.FEATURE_DIM, 0.05, np.float32)
+    )  # small std: random features decode to short root paths that stay inside the rooms
+    batch = {
+        "features": rng.standard_normal((batch_size, cfg.window, cfg.feature_dim)).astype(np.float32),
+        "start": np.stack(
+            [rng.uniform(-3, 3, batch_size), rng.uniform(-2, 2, batch_size), rng.uniform(-3, 3, batch_size)], -1
+        ).astype(np.float32),
+        "scene": rng.integers(0, 24, batch_size).astype(np.int32),
+        "mask": np.ones(batch_size, bool),
+    }
+    return stack, norm, batch
+
+
+def bench(size: str, variant: str, steps: int) -> dict:
+    config = experiment_config(variant, size)
+    cfg, optim = tokenizer_config(config), optim_config(config)
+    bs = config.train.batch_size
+    stack, norm, batch = synthetic_inputs(cfg, bs)
+    stage = TokenizerStage(cfg, norm, optim)
+    context = stage.make_context(rasters=stack if cfg.scene == "heightmap" else None)
+    if cfg.scene == "voxel":
+        raise SystemExit("bench_tokenizer: the voxel variant needs occupancy grids; bench a heightmap variant")
+    batch = jax.device_put(batch)
+    state = jax.jit(stage.init_state)(jax.random.key(0), batch, context)
+    step = jax.jit(stage.train_step, donate_argnums=0)
+    key = jax.random.key(1)
+    t = time.perf_counter()
+    state, m = step(state, batch, key, context)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t
+    state, m = step(state, batch, key, context)  # warm-up
+    jax.block_until_ready(m)
+    t = time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, batch, key, context)
+    jax.block_until_ready((state, m))
+    dt = time.perf_counter() - t
+    params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
+    return {
+        "size": size, "variant": variant, "batch": bs, "width": cfg.width, "codes": cfg.codebook_size,
+        "code_dim": cfg.code_dim, "params": params, "compile_s": compile_s, "steps": steps,
+        "steps_per_s": steps / dt, "windows_per_s": steps * bs / dt, "loss": float(m["loss"]),
+    }  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="paper,cpu,tiny")
+    ap.add_argument("--variant", default="full", help="full (ours), A1, A2a, A2b, A4a, A4b")
+    ap.add_argument("--steps", type=int, default=None)
+    args = ap.parse_args()
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s), jax {jax.__version__}")
+    for size in args.sizes.split(","):
+        steps = args.steps or (3 if size == "paper" else 20)
+        r = bench(size, args.variant, steps)
+        print(
+            f"{r['size']:>6} {r['variant']}: batch {r['batch']}, width {r['width']}, K={r['codes']} x {r['code_dim']}, "
+            f"{r['params'] / 1e6:.2f} M params | compile {r['compile_s']:.1f} s | {r['steps_per_s']:.3f} steps/s "
+            f"({r['windows_per_s']:.0f} windows/s, {r['steps']} steps timed)"
+        )
+
+
+if __name__ == "__main__":
+    main()
