@@ -171,18 +171,11 @@ def _markdown(r: dict) -> str:
     lines += ["| step | seconds |", "|---|---|"] + [f"| {k} | {v} |" for k, v in r["seconds"].items()]
     for name in ("tokenizer", "planner", "refiner"):
         m = r.get(f"{name}_final_metrics", {})
-        shown = {k: v for k, v in m.items() if k in ("step", "loss", "rec", "mpjpe_mm", "perplexity", "accuracy",
-                                                     "pos_l1_m", "vel_l1")}  # fmt: skip
+        shown = {k.removeprefix("train/"): v for k, v in m.items() if k == "step" or k.startswith("train/")}
         lines += ["", f"{name} at the end of training: " + ", ".join(f"{k} {v}" for k, v in shown.items())]
-    t = r.get("tokenizer_test", {})
+    t = r.get("tokenizer_test", {}).get("metrics", {})
     if t:
-        lines += [
-            "",
-            "tokenizer on the test split: "
-            + ", ".join(
-                f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in t.items() if not isinstance(v, dict)
-            ),
-        ]
+        lines += ["", "tokenizer on the test split: " + ", ".join(f"{k} {v:.3f}" for k, v in t.items())]
     lines += ["", "| prompt | object | start distance (m) | end distance (m) |", "|---|---|---|---|"]
     for g in r.get("generation", []):
         lines.append(f"| {g['prompt']} | {g['object']} | {g['start_distance_m']} | {g['end_distance_m']} |")
