@@ -159,6 +159,11 @@ def test_tiny_train_resume_and_eval_end_to_end(world, tmp_path, capsys):
     # the position error splits into pose and root path (triangle inequality per joint and frame)
     assert m["mpjpe_mm"] <= m["mpjpe_local_mm"] + m["root_error_mm"] + 1e-6
     assert m["root_height_error_mm"] <= m["root_error_mm"] + 1e-6
+    # interaction / locomotion windows partition the split
+    parts = rec["breakdown"]
+    assert sum(p["num_windows"] for p in parts.values()) == n_test
+    pooled = sum(p["num_windows"] * p["mpjpe_mm"] for p in parts.values()) / n_test
+    assert pooled == pytest.approx(m["mpjpe_mm"], rel=1e-9)
 
     # the ground-truth reference equals the metrics of the dataset's own world positions: the decode path and
     # the start poses put the windows where they are in the scene

@@ -25,6 +25,11 @@ Diagnostics that split the position error: ``mpjpe_local_mm`` (joints relative t
 the root path), ``root_error_mm`` (pelvis position) and ``root_height_error_mm`` (|pelvis y error|: what the
 scene's surface heights determine when sitting or stepping up).
 
+When the dataset records activity segments per sequence (the synthetic world's ``info.sequences[id].segments``),
+``breakdown`` repeats the main metrics for *interaction* windows (at least ``INTERACTION_MIN_FRAMES`` frames of
+sitting down, seated, standing up or stepping up/down: the body meets a surface other than the floor) and
+*locomotion* windows (the rest), which is where a scene-aware decoder should and should not make a difference.
+
 The same contact and penetration numbers of the ground truth are reported under ``ground_truth`` (what the
 metric gives for the data itself; the synthetic world's motions are built to touch surfaces within 1 cm).
 The result is written atomically to ``DIR/eval_<split>.json``; :func:`markdown_row` formats one table row.
@@ -48,6 +53,8 @@ from scemos_jax.training.loop import CHECKPOINT_DIR, CONFIG_FILE
 from scemos_jax.training.tokenizer_run import make_stage, scene_rasters
 
 BATCH_KEYS = ("features", "start", "scene", "mask")
+INTERACTION_KINDS = ("sit", "sit_idle", "stand_up", "step_up", "step_down")
+INTERACTION_MIN_FRAMES = 10  # 0.5 s at 20 fps
 MARKDOWN_HEADER = (
     "| Variant | MPJPE (mm) | MPJVE (mm) | Contact | Pen. mean (mm) | Pen. max (mm) | Code usage | Step |\n"
     "|---|---|---|---|---|---|---|---|"
@@ -75,10 +82,42 @@ def _eval_fn(stage):
     return jax.jit(fn)
 
 
+def interaction_windows(ds, windows: np.ndarray, length: int) -> np.ndarray | None:
+    """[W] bool: window (seq, start) overlaps interaction segments by >= INTERACTION_MIN_FRAMES frames; None when
+    the dataset records no segments."""
+    seqs = (ds.info or {}).get("sequences")
+    if not isinstance(seqs, dict) or not seqs:
+        return None
+    out = np.zeros(len(windows), bool)
+    for i, (si, start) in enumerate(np.asarray(windows)[:, :2]):
+        segments = (seqs.get(ds.sequences[int(si)].id) or {}).get("segments") or []
+        overlap = sum(
+            max(0, min(int(g["stop"]), start + length) - max(int(g["start"]), start))
+            for g in segments
+            if g.get("kind") in INTERACTION_KINDS
+        )
+        out[i] = overlap >= INTERACTION_MIN_FRAMES
+    return out
+
+
 def _masked_mean(x: np.ndarray, mask: np.ndarray) -> float:
     """Mean of per-frame values [B, N] over the valid windows (mask [B]) and all frames."""
     w = np.asarray(mask, np.float64)[:, None]
     return float((x * w).sum() / max(w.sum() * x.shape[1], 1.0))
+
+
+GROUPS = ("interaction", "locomotion")
+GROUP_METRICS = ("mpjpe_mm", "mpjve_mm", "root_height_error_mm", "contact", "penetration_mean_mm")
+
+
+def _add_group(acc: dict, pred, gt, surfaces, scene, mask, tol, samples, max_depth) -> None:
+    n = int(mask.sum())
+    acc["mpjpe_mm"].add(metrics.mpjpe(pred, gt, mask), n)
+    acc["mpjve_mm"].add(metrics.mpjve(pred, gt, mask), n)
+    acc["root_height_error_mm"].add(1000.0 * _masked_mean(np.abs(pred[..., 0, 1] - gt[..., 0, 1]), mask), n)
+    acc["contact"].add(metrics.foot_contact_score(pred, surfaces, scene, mask, tol=tol), n)
+    pen = metrics.penetration(pred, surfaces, scene, mask, samples_per_bone=samples, max_depth=max_depth)
+    acc["penetration_mean_mm"].add(pen["mean_mm"], n)
 
 
 class _Mean:
@@ -155,6 +194,8 @@ def evaluate_tokenizer(
              "root_error_mm", "root_height_error_mm", "gt_contact", "gt_penetration_mean_mm")  # fmt: skip
     means = {k: _Mean() for k in names}
     pen_max = gt_pen_max = 0.0
+    interaction = interaction_windows(ds, loader.windows, config.data.window)
+    groups = {} if interaction is None else {g: {k: _Mean() for k in GROUP_METRICS} for g in GROUPS}
     codes = []
     for batch in tqdm(loader, total=len(loader), desc=f"eval {split}", disable=not progress, unit="batch"):
         out = jax.device_get(fn(state, {k: batch[k] for k in BATCH_KEYS}, context))
@@ -176,6 +217,12 @@ def evaluate_tokenizer(
         means["gt_penetration_mean_mm"].add(gpen["mean_mm"], n)
         pen_max, gt_pen_max = max(pen_max, pen["max_mm"]), max(gt_pen_max, gpen["max_mm"])
         codes.append(np.asarray(out["indices"])[mask])
+        if groups:
+            inter = interaction[batch["window"]]
+            for g, sel in zip(GROUPS, (inter, ~inter)):
+                gm = mask & sel
+                if gm.any():
+                    _add_group(groups[g], pred, gt, surfaces, scene, gm, tol, samples, max_depth)
     usage = metrics.codebook_usage(np.concatenate(codes), stage.cfg.codebook_size)
 
     record = {
@@ -205,6 +252,9 @@ def evaluate_tokenizer(
             "contact": means["gt_contact"].value,
             "penetration_mean_mm": means["gt_penetration_mean_mm"].value,
             "penetration_max_mm": gt_pen_max,
+        },
+        "breakdown": {
+            g: {"num_windows": v["mpjpe_mm"].count, **{k: m.value for k, m in v.items()}} for g, v in groups.items()
         },
         "settings": {
             "contact_tol_m": tol,
