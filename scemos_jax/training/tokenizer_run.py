@@ -125,14 +125,14 @@ def scene_stacks(
         cell = _scene_cell(config, "raster_cell", 0.02)
         rasters = dataset_rasters(dataset, cell, cache_dir=_sub(cache, "rasters"), progress=progress)
         digest = _digest_of(r.source for r in rasters)
-        return RasterStack.from_rasters(rasters, dataset.scene_ids), None, {"kind": "heightmap", "cell": cell,
-                                                                            "meshes": digest}  # fmt: skip
+        ids = {"kind": "heightmap", "cell": cell, "meshes": digest}
+        return RasterStack.from_rasters(rasters, dataset.scene_ids), None, ids
     if cfg.scene == "voxel":
         cell = _scene_cell(config, "occupancy_cell", 0.05)
         grids = dataset_occupancy(dataset, cell, cache_dir=_sub(cache, "occupancy"), progress=progress)
         digest = _digest_of(g.source for g in grids)
-        return None, OccupancyStack.from_grids(grids, dataset.scene_ids), {"kind": "voxel", "cell": cell,
-                                                                           "meshes": digest}  # fmt: skip
+        ids = {"kind": "voxel", "cell": cell, "meshes": digest}
+        return None, OccupancyStack.from_grids(grids, dataset.scene_ids), ids
     return None, None, {"kind": "none"}
 
 
@@ -144,8 +144,8 @@ def scene_rasters(config: ConfigDict, dataset, *, workdir=None, progress: bool =
     """Host-side height rasters of every scene (``scene.raster_cell``; cached like the stage's), in
     ``dataset.scene_ids`` order: the surfaces the evaluation scores contact and penetration against."""
     cell = _scene_cell(config, "raster_cell", 0.02)
-    return dataset_rasters(dataset, cell, cache_dir=_sub(cache_dir(config, dataset, workdir), "rasters"),
-                           progress=progress)  # fmt: skip
+    cache = _sub(cache_dir(config, dataset, workdir), "rasters")
+    return dataset_rasters(dataset, cell, cache_dir=cache, progress=progress)
 
 
 def _digest_of(sources) -> str:
