@@ -32,7 +32,7 @@ import numpy as np
 
 from scemos_jax import motion
 from scemos_jax import rotations as R
-from scemos_jax.models.tokenizer import denormalize, sample_scene_cue, token_cue_frames, token_cue_points
+from scemos_jax.models.tokenizer import denormalize, sample_scene_cue, token_cue_points
 
 
 class GenerationError(ValueError):
@@ -363,5 +363,4 @@ def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guid
     return 0
 
 
-__all__ = ["GenerationError", "GenerationResult", "Generator", "generate_main", "load_scene", "make_causal_decoder",
-           "token_cue_frames"]  # fmt: skip
+__all__ = ["GenerationError", "GenerationResult", "Generator", "generate_main", "load_scene", "make_causal_decoder"]

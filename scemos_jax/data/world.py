@@ -94,7 +94,7 @@ def _stand_targets(obj: SceneObject):
     return [t for t in obj.targets if t.kind == "stand"]
 
 
-def _walk_to(script: _Script, free: nav.FreeSpace, goal_xz, rng, text: str, obj, speed: float) -> bool:
+def _walk_to(script: _Script, free: nav.FreeSpace, goal_xz, text: str, obj, speed: float) -> bool:
     try:
         path = nav.plan_path(free, script.xz, goal_xz)
     except nav.NoPathError:
@@ -161,7 +161,7 @@ def _activity(kind: str, script: _Script, meta: SceneMeta, free: nav.FreeSpace, 
         k = int(rng.integers(len(sits)))
         sit, stand = sits[k], stands[min(k, len(stands) - 1)]
         walk_text = describe("walk_to", rng, label=obj.label, color=obj.color_name)
-        ok = _walk_to(script, free, np.asarray(stand.position)[[0, 2]], rng, walk_text, obj, speed)
+        ok = _walk_to(script, free, np.asarray(stand.position)[[0, 2]], walk_text, obj, speed)
         if ok:
             act = sm.SitDown(_seat_pelvis(obj, sit, body), sit.heading, obj.top_height)
             script.add(act, describe("sit", rng, label=obj.label, color=obj.color_name), obj, 3.0)
@@ -179,7 +179,7 @@ def _activity(kind: str, script: _Script, meta: SceneMeta, free: nav.FreeSpace, 
         stand = _stand_targets(obj)[0]
         floor_xz = np.asarray(stand.position)[[0, 2]]
         walk_text = describe("walk_to", rng, label=obj.label, color=obj.color_name)
-        ok = _walk_to(script, free, floor_xz, rng, walk_text, obj, speed)
+        ok = _walk_to(script, free, floor_xz, walk_text, obj, speed)
         if ok:
             up = describe("step_up", rng, label=obj.label, color=obj.color_name)
             for t in steps:  # lowest first: one step up per tread
@@ -199,14 +199,12 @@ def _activity(kind: str, script: _Script, meta: SceneMeta, free: nav.FreeSpace, 
         obj = objs[int(rng.integers(len(objs)))]
         stands = _stand_targets(obj)
         goal = np.asarray(stands[int(rng.integers(len(stands)))].position)[[0, 2]]
-        ok = _walk_to(
-            script, free, goal, rng, describe("walk_to", rng, label=obj.label, color=obj.color_name), obj, speed
-        )
+        ok = _walk_to(script, free, goal, describe("walk_to", rng, label=obj.label, color=obj.color_name), obj, speed)
     elif kind == "wander":
         goal = nav.random_free_point(free, rng)
         if np.linalg.norm(goal - script.xz) < 1.0:
             return False
-        ok = _walk_to(script, free, goal, rng, describe("walk", rng), None, speed)
+        ok = _walk_to(script, free, goal, describe("walk", rng), None, speed)
     elif kind == "turn":
         heading = float(rng.uniform(-math.pi, math.pi))
         script.add(sm.Turn(heading), describe("turn", rng), None, 2.0)
