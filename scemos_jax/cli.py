@@ -120,8 +120,12 @@ TRAIN_STAGES = {
     "tokenizer": "scemos_jax.training.tokenizer_run:train_tokenizer_main",
     "planner": "scemos_jax.training.planner_run:train_planner_main",
     "refiner": "scemos_jax.training.refiner_run:train_refiner_main",
+    "evaluator": "scemos_jax.training.evaluator_run:train_evaluator_main",
 }
-EVAL_STAGES = {"tokenizer": "scemos_jax.evaluation.tokenizer_eval:eval_tokenizer_main"}
+EVAL_STAGES = {
+    "tokenizer": "scemos_jax.evaluation.tokenizer_eval:eval_tokenizer_main",
+    "evaluator": "scemos_jax.training.evaluator_run:eval_evaluator_main",
+}
 
 
 def _resolve(target: str):
@@ -140,6 +144,16 @@ def cmd_eval(args) -> int:
     fn = _resolve(EVAL_STAGES[args.stage])
     fn(args.workdir, args.split, batch_size=args.batch_size, progress=not args.no_progress)
     return 0
+
+
+def cmd_eval_generation(args) -> int:
+    from scemos_jax.evaluation.generation_eval import eval_generation_main
+
+    return eval_generation_main(
+        args.run, args.evaluator, args.out, split=args.split, samples=args.samples, seed=args.seed,
+        heading=args.heading, refine=not args.no_refine, guidance=args.guidance, name=args.name,
+        progress=not args.no_progress,
+    )  # fmt: skip
 
 
 def cmd_generate(args) -> int:
@@ -235,13 +249,31 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
     q.set_defaults(func=cmd_train, accepts_overrides=True)
 
-    q = sub.add_parser("eval", help="evaluate a trained stage on a split (JSON in the workdir + a markdown row)")
-    q.add_argument("stage", choices=sorted(EVAL_STAGES))
-    q.add_argument("--workdir", type=Path, required=True)
+    ev = sub.add_parser("eval", help="evaluate a trained stage, or generated motion, on a split").add_subparsers(
+        dest="stage", required=True
+    )
+    what = {"tokenizer": "reconstruction (MPJPE, contact, ...)",
+            "evaluator": "the text-motion evaluator on real motion (its R-precision ceiling)"}  # fmt: skip
+    for stage in ("tokenizer", "evaluator"):
+        q = ev.add_parser(stage, help=f"{what[stage]}: JSON in the workdir + a summary")
+        q.add_argument("--workdir", type=Path, required=True)
+        q.add_argument("--split", default="test", choices=("train", "val", "test"))
+        q.add_argument("--batch-size", type=int, default=None, help="windows per batch (default: the config's)")
+        q.add_argument("--no-progress", action="store_true")
+        q.set_defaults(func=cmd_eval)
+    q = ev.add_parser("generation", help="generate for a split's annotations and score it (paper Tables 1, A.2)")
+    q.add_argument("--run", type=Path, required=True, help="folder with tokenizer/, planner/, refiner/ runs")
+    q.add_argument("--evaluator", type=Path, required=True, help="a `scemos train evaluator` workdir")
     q.add_argument("--split", default="test", choices=("train", "val", "test"))
-    q.add_argument("--batch-size", type=int, default=None, help="windows per batch (default: the config's eval size)")
+    q.add_argument("--samples", type=int, default=None, help="annotations to evaluate (default: all of the split)")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--heading", default="gt", choices=("gt", "random"), help="start heading: ground truth or random")
+    q.add_argument("--no-refine", action="store_true", help="without the trajectory refiner (Table 1 row A7)")
+    q.add_argument("--guidance", type=float, default=2.0)
+    q.add_argument("--name", default=None, help="the row's label (default: the run folder's name)")
+    q.add_argument("--out", type=Path, required=True, help="result JSON (a .md table beside it)")
     q.add_argument("--no-progress", action="store_true")
-    q.set_defaults(func=cmd_eval)
+    q.set_defaults(func=cmd_eval_generation)
 
     q = sub.add_parser("generate", help="text + scene -> motion (npz, BVH, GIF) with a trained run folder")
     q.add_argument("--run", type=Path, required=True, help="folder with tokenizer/, planner/, refiner/ runs")

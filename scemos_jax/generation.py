@@ -76,6 +76,16 @@ def make_causal_decoder(stage):
     return jax.jit(decode)
 
 
+# The image encoders that ship with the package, by the start of their id: what make_image_encoder takes
+NAMED_IMAGE_ENCODERS = {"builtin-patchstats-v1-": None, "efficientnet-lite0-": "efficientnet-lite0"}
+
+
+def _named_encoder(encoder_id: str):
+    """The ``make_image_encoder`` argument of a shipped encoder whose id this is (None: the built-in stand-in,
+    also for a user's file, which must then be passed and is checked against the id)."""
+    return next((arg for prefix, arg in NAMED_IMAGE_ENCODERS.items() if encoder_id.startswith(prefix)), None)
+
+
 # ----------------------------------------------------------------------------------------------- scenes
 
 
@@ -220,9 +230,9 @@ class Generator:
     def _encoders(self, image_encoder, text_encoder):
         from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
 
-        image_encoder = image_encoder or make_image_encoder(None)
-        text_encoder = text_encoder or make_text_encoder(None)
         ids = self.plan_stage.encoder_ids
+        image_encoder = image_encoder or make_image_encoder(_named_encoder(ids["image"]["encoder"]))
+        text_encoder = text_encoder or make_text_encoder(None)
         for kind, want, enc in (("image", ids["image"]["encoder"], image_encoder), ("text", ids["text"], text_encoder)):
             if want != enc.id:
                 raise GenerationError(

@@ -55,6 +55,10 @@ def _copy(src, dst):
         (lambda d: d.__setitem__("format_version", 99), "dataset.json", "'format_version' is 99"),
         (lambda d: d["sequences"][1].__setitem__("offset", 7), "dataset.json", "sequences[1].offset"),
         (lambda d: d["sequences"][0]["texts"].append([150, 250, "x"]), "dataset.json", "sequences[0].texts[2]"),
+        (lambda d: d["sequences"][0]["texts"][0].update(interaction="dance"), "dataset.json", "texts[0].interaction"),
+        (lambda d: d["sequences"][0]["texts"][0].update(target="nope"), "dataset.json", "texts[0].target' names"),
+        (lambda d: d["sequences"][0]["texts"][0].update(goal=[1, 2]), "dataset.json", "unknown keys ['goal']"),
+        (lambda d: d["sequences"][0]["texts"][0].pop("text"), "dataset.json", "sequences[0].texts[0].text"),
         (lambda d: d["sequences"][0].__setitem__("scene", "nope"), "dataset.json", "unknown scene 'nope'"),
         (lambda d: d["scenes"][0].__setitem__("split", "dev"), "dataset.json", "scenes[0].split"),
     ],
@@ -113,3 +117,20 @@ def test_failed_write_keeps_previous_dataset(ds_path, tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".keep")]  # no temporary folder left
     with pytest.raises(FileExistsError):
         DatasetWriter(target, name="x", source="test").finish()
+
+
+def test_version_1_annotations_are_read_without_targets(ds_path, tmp_path):
+    old = _copy(ds_path, tmp_path / "v1")
+    index = json.loads((old / "dataset.json").read_text())
+    index["format_version"] = 1
+    for seq in index["sequences"]:
+        seq["texts"] = [[t["start"], t["end"], t["text"]] for t in seq["texts"]]
+    (old / "dataset.json").write_text(json.dumps(index))
+    ds, new = load_dataset(old), load_dataset(ds_path)
+    assert [s.texts for s in ds.sequences] == [s.texts for s in new.sequences]  # the fixture has no targets
+    assert all(t.target is None and t.interaction is None for s in ds.sequences for t in s.texts)
+    index["sequences"][0]["texts"][0] = {"start": 0, "end": 5, "text": "x"}  # a v2 entry in a v1 file
+    (old / "dataset.json").write_text(json.dumps(index))
+    with pytest.raises(DatasetError, match=r"texts\[0\]' must be \[start, end, text\] \(format version 1\)"):
+        load_dataset(old)
+

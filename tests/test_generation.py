@@ -100,3 +100,62 @@ def test_clear_errors(gen, run, tmp_path):
     with pytest.raises(GenerationError, match="neither a scene"):
         gen.generate("no_such_room", "walk")
     assert len(JOINT_NAMES) == 22
+
+
+# ----------------------------------------------------------------------------------- scemos eval generation
+
+
+@pytest.fixture(scope="module")
+def evaluator(run):
+    from scemos_jax.training.evaluator_run import train_evaluator_main
+
+    run_dir, ds = run
+    workdir = run_dir.parent / "evaluator"
+    assert train_evaluator_main("experiments/evaluator/default.py:tiny", workdir, [f"--config.data.path={ds.root}"],
+                                progress=False) == 0  # fmt: skip
+    return workdir
+
+
+def test_sampled_annotations_follow_the_protocol(run):
+    from scemos_jax.evaluation.generation_eval import sample_annotations
+
+    _, ds = run
+    gt = sample_annotations(ds, "test", None, 0, "gt", 240)
+    rnd = sample_annotations(ds, "test", None, 0, "random", 240)
+    assert len(gt) == sum(len(ds.sequences[i].texts) for i in ds.split_sequences("test"))
+    for a, b in zip(gt, rnd):
+        assert a.pose[:2] == b.pose[:2] and (a.seq, a.start, a.end) == (b.seq, b.start, b.end)
+        assert a.segments == min(3, -(-(a.end - a.start) // 80))
+        seq = ds.sequences[a.seq]
+        np.testing.assert_allclose(a.pose[:2], ds.positions[seq.offset + a.start, 0, [0, 2]], atol=1e-5)
+    assert np.std([b.pose[2] - a.pose[2] for a, b in zip(gt, rnd)]) > 0.5  # other headings
+    assert [s.start for s in sample_annotations(ds, "test", 2, 0, "gt", 240)] == [
+        s.start for s in sample_annotations(ds, "test", 2, 0, "gt", 240)
+    ]
+
+
+def test_eval_generation_end_to_end(run, evaluator, tmp_path):
+    from scemos_jax.cli import main
+
+    run_dir, _ = run
+    out = tmp_path / "ours.json"
+    args = ["eval", "generation", "--run", str(run_dir), "--evaluator", str(evaluator), "--samples", "4", "--out"]
+    assert main([*args, str(out), "--no-progress"]) == 0
+    rec = json.loads(out.read_text())
+    assert rec["num_samples"] == 4 and rec["refine"] is True and rec["heading"] == "gt"
+    m, gt = rec["metrics"], rec["ground_truth"]
+    for key in ("fid", "mm_dist", "pfc", "foot_skating_cm_s", "contact", "goal_accuracy", "scene_violations"):
+        assert np.isfinite(m[key]) and np.isfinite(gt[key]), key
+    assert 0 <= m["r_precision"]["top1"]["mean"] <= m["r_precision"]["top3"]["mean"] <= 1
+    # the ground truth reaches its goals and stays on the walkable floor, off furniture it does not use
+    assert gt["goal_accuracy"] == 1.0 and gt["scene_violations"] == 0.0
+    assert "| ground truth | gt |" in out.with_suffix(".md").read_text()
+    # deterministic for a seed; --no-refine and random headings give other motion
+    again = tmp_path / "again.json"
+    assert main([*args, str(again), "--no-progress"]) == 0
+    assert json.loads(again.read_text())["metrics"] == m
+    raw = tmp_path / "a7.json"
+    assert main([*args, str(raw), "--no-progress", "--no-refine", "--heading", "random", "--name", "A7"]) == 0
+    a7 = json.loads(raw.read_text())
+    assert a7["refine"] is False and a7["name"] == "A7" and a7["metrics"] != m
+    assert a7["ground_truth"]["goal_accuracy"] == 1.0  # the ground truth is scored from its own poses

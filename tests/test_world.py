@@ -111,3 +111,32 @@ def test_same_seed_byte_identical_other_seed_differs(world, tmp_path):
     assert not mismatch and not errors and len(match) == len(files) > 10
     assert a.scene_meta("room_0000") != c.scene_meta("room_0000")
     assert load_dataset(c.root).num_frames != a.num_frames
+
+
+def _footprint_distance(meta, name, xz):
+    o = meta.object(name)
+    lo, hi = np.asarray(o.box_min)[[0, 2]], np.asarray(o.box_max)[[0, 2]]
+    return float(np.linalg.norm(np.maximum(np.maximum(lo - xz, xz - hi), 0.0)))
+
+
+def test_annotations_name_their_target_and_a_walk_to_it_ends_within_half_a_metre(world):
+    """Every annotation that names an object carries it as its target; a walk to an object (and a sit or a step
+    onto it) ends with the pelvis within the evaluation's 0.5 m goal radius of the object's footprint."""
+    kinds, walks = set(), 0
+    for s in world.sequences:
+        meta = world.scene_meta(s.scene)
+        pelvis = world.positions[s.offset : s.offset + s.length, 0]
+        for t in s.texts:
+            assert t.interaction is not None, (s.id, t)
+            kinds.add(t.interaction)
+            if t.target is None:
+                assert t.interaction in ("walk", "turn", "idle"), (s.id, t)
+                continue
+            obj = meta.object(t.target)
+            if obj.color_name in t.text or obj.label in t.text:  # texts that name an object name this one
+                assert t.interaction != "walk"
+            if t.interaction in ("walk_to", "sit", "step_up"):
+                walks += t.interaction == "walk_to"
+                d = _footprint_distance(meta, t.target, pelvis[t.end - 1, [0, 2]])
+                assert d <= 0.45, (s.id, t, d)
+    assert {"walk_to", "sit", "stand_up"} <= kinds and walks >= 5

@@ -1,6 +1,6 @@
 """The one on-disk dataset format, written by every source (TRUMANS importer, synthetic world).
 
-Layout of a dataset folder (``FORMAT_VERSION`` = 1)::
+Layout of a dataset folder (``FORMAT_VERSION`` = 2)::
 
     dataset.json            index: version, name, source, fps, joints, scenes, sequences with texts, stats
     arrays/translation.npy  [F, 3]     float32  pelvis (root joint) world position, metres, y up
@@ -13,8 +13,15 @@ Layout of a dataset folder (``FORMAT_VERSION`` = 1)::
     stats.npz               mean, std [268]: feature normalisation statistics of the train split's windows
 
 All sequences are concatenated along F at 20 fps; ``dataset.json`` gives each one's ``offset`` and ``length``,
-its scene and split, and its text annotations as ``[start, end, text]`` frame ranges (end exclusive, frames
-of that sequence). The arrays are memory-mapped on read. The whole folder is written under a temporary name
+its scene and split, and its text annotations over frame ranges (end exclusive, frames of that sequence)::
+
+    {"start": 40, "end": 130, "text": "walk to the red chair", "target": "chair_0", "interaction": "walk_to"}
+
+``target`` (optional, null when absent) names the object of the sequence's scene the annotated action goes to
+or acts on (an ``objects[].name`` of its scene metadata, whose footprint box locates it); ``interaction``
+(optional) is the kind of action, one of :data:`INTERACTIONS`. The synthetic world fills both; the TRUMANS
+importer leaves them absent. Version 1 folders (annotations ``[start, end, text]``, no targets) are still read.
+The arrays are memory-mapped on read. The whole folder is written under a temporary name
 and renamed when complete; reading validates every field and names the file and field of any error.
 """
 
@@ -33,7 +40,8 @@ from scemos_jax.motion import FEATURE_DIM, FPS, Normalizer
 from scemos_jax.scene.meta import SceneMeta, SceneMetaError, load_scene_meta
 from scemos_jax.skeleton import JOINT_NAMES, NUM_JOINTS
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READ_VERSIONS = (1, 2)  # version 1: annotations are [start, end, text] lists without targets
 SPLITS = ("train", "val", "test")
 STATS_WINDOW = 80  # stats are computed over train windows of this length ...
 STATS_STRIDE = 20  # ... taken at this stride
@@ -45,6 +53,11 @@ ARRAYS = {
 }
 
 
+# The kinds of action an annotation may name (``interaction``); the text templates' kinds plus reaching.
+INTERACTIONS = ("walk_to", "walk", "walk_fast", "walk_slow", "turn", "sit", "sit_idle", "stand_up", "step_up",
+                "step_down", "idle", "lie", "reach")  # fmt: skip
+
+
 class DatasetError(ValueError):
     """A dataset folder that cannot be read; the message names the file and the field."""
 
@@ -54,6 +67,21 @@ class TextSpan:
     start: int  # first frame (in the sequence)
     end: int  # one past the last frame
     text: str
+    target: str | None = None  # name of the scene object the action goes to / acts on
+    interaction: str | None = None  # one of INTERACTIONS
+
+    def to_json(self) -> dict:
+        return {"start": self.start, "end": self.end, "text": self.text, "target": self.target,
+                "interaction": self.interaction}  # fmt: skip
+
+
+def _span(entry) -> TextSpan:
+    """A TextSpan of a validated annotation: a v2 dict or a v1 ``[start, end, text]`` list."""
+    if isinstance(entry, dict):
+        return TextSpan(int(entry["start"]), int(entry["end"]), str(entry["text"]), entry.get("target"),
+                        entry.get("interaction"))  # fmt: skip
+    a, b, t = entry
+    return TextSpan(int(a), int(b), str(t))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +115,7 @@ class Dataset:
         self.sequences: tuple[SequenceInfo, ...] = tuple(
             SequenceInfo(
                 id=s["id"], scene=s["scene"], split=s["split"], offset=s["offset"], length=s["length"],
-                texts=tuple(TextSpan(int(a), int(b), str(t)) for a, b, t in s["texts"]),
+                texts=tuple(_span(t) for t in s["texts"]),
             )
             for s in index["sequences"]
         )  # fmt: skip
@@ -157,8 +185,8 @@ def _req(d: dict, key: str, kind, where: str, src: Path):
 
 def _validate_index(index: dict, src: Path) -> None:
     version = _req(index, "format_version", int, "", src)
-    if version != FORMAT_VERSION:
-        raise DatasetError(f"{src}: field 'format_version' is {version}; this code reads version {FORMAT_VERSION}")
+    if version not in READ_VERSIONS:
+        raise DatasetError(f"{src}: field 'format_version' is {version}; this code reads versions {READ_VERSIONS}")
     for key, kind in (("name", str), ("source", str), ("fps", int), ("num_frames", int), ("joint_names", list)):
         _req(index, key, kind, "", src)
     if index["fps"] != FPS:
@@ -195,20 +223,41 @@ def _validate_index(index: dict, src: Path) -> None:
             )
         end = off + length
         for k, t in enumerate(_req(s, "texts", list, w, src)):
-            tw = f"{w}texts[{k}]"
-            if (
-                not isinstance(t, list)
-                or len(t) != 3
-                or not all(isinstance(x, int) and not isinstance(x, bool) for x in t[:2])
-                or not isinstance(t[2], str)
-            ):
-                raise DatasetError(f"{src}: field '{tw}' must be [start, end, text]")
-            if not 0 <= t[0] < t[1] <= length:
-                raise DatasetError(f"{src}: field '{tw}' frame range [{t[0]}, {t[1]}) is outside [0, {length})")
-            if not t[2].strip():
-                raise DatasetError(f"{src}: field '{tw}' has an empty text")
+            _validate_annotation(t, version, f"{w}texts[{k}]", length, src)
     if end != total:
         raise DatasetError(f"{src}: sequences cover {end} frames but field 'num_frames' is {total}")
+
+
+def _validate_annotation(t, version: int, tw: str, length: int, src: Path) -> None:
+    """One text annotation: a v2 dict ``{start, end, text[, target, interaction]}`` or a v1 list."""
+    if version == 1:
+        if (
+            not isinstance(t, list)
+            or len(t) != 3
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in t[:2])
+            or not isinstance(t[2], str)
+        ):
+            raise DatasetError(f"{src}: field '{tw}' must be [start, end, text] (format version 1)")
+        a, b, text = t
+    else:
+        if not isinstance(t, dict):
+            raise DatasetError(f"{src}: field '{tw}' must be an object {{start, end, text, target, interaction}}")
+        a, b, text = (_req(t, k, kind, f"{tw}.", src) for k, kind in (("start", int), ("end", int), ("text", str)))
+        extra = sorted(set(t) - {"start", "end", "text", "target", "interaction"})
+        if extra:
+            raise DatasetError(f"{src}: field '{tw}' has unknown keys {extra}")
+        for key in ("target", "interaction"):
+            v = t.get(key)
+            if v is not None and (not isinstance(v, str) or not v):
+                raise DatasetError(f"{src}: field '{tw}.{key}' must be a non-empty string or null")
+        if t.get("interaction") is not None and t["interaction"] not in INTERACTIONS:
+            raise DatasetError(
+                f"{src}: field '{tw}.interaction' is {t['interaction']!r}; expected one of {INTERACTIONS}"
+            )
+    if not 0 <= a < b <= length:
+        raise DatasetError(f"{src}: field '{tw}' frame range [{a}, {b}) is outside [0, {length})")
+    if not text.strip():
+        raise DatasetError(f"{src}: field '{tw}' has an empty text")
 
 
 def load_dataset(path: str | Path, *, require_stats: bool = True, check_values: bool = True) -> Dataset:
@@ -270,6 +319,14 @@ def load_dataset(path: str | Path, *, require_stats: bool = True, check_values: 
             raise DatasetError(f"{meta_path}: field 'id' is {meta.id!r} but dataset.json lists it as {s.id!r}")
         if not (meta_path.parent / meta.mesh).exists():
             raise DatasetError(f"{meta_path}: field 'mesh' names {meta.mesh!r}, which does not exist")
+    for i, seq in enumerate(ds.sequences):
+        names = {o.name for o in ds.scene_meta(seq.scene).objects}
+        for k, t in enumerate(seq.texts):
+            if t.target is not None and t.target not in names:
+                raise DatasetError(
+                    f"{src}: field 'sequences[{i}].texts[{k}].target' names {t.target!r}, which is not an object of "
+                    f"scene {seq.scene!r} ({root / ds.scene_info(seq.scene).meta_file})"
+                )
     return ds
 
 
@@ -280,6 +337,13 @@ def load_dataset(path: str | Path, *, require_stats: bool = True, check_values: 
 class _PendingSequence:
     info: dict
     arrays: dict[str, np.ndarray]
+
+
+def _as_span(t) -> TextSpan:
+    if isinstance(t, TextSpan):
+        return t
+    a, b, text, *rest = t
+    return TextSpan(int(a), int(b), str(text), *(None if v is None else str(v) for v in rest))
 
 
 class DatasetWriter:
@@ -316,9 +380,11 @@ class DatasetWriter:
         positions: np.ndarray,
         rotations: np.ndarray,
         contacts: np.ndarray,
-        texts: Sequence[tuple[int, int, str]] = (),
+        texts: Sequence[TextSpan | tuple] = (),
     ) -> None:
-        """Adds a sequence at 20 fps: world positions [T, J, 3], local quaternions [T, J, 4], contacts [T, 4]."""
+        """Adds a sequence at 20 fps: world positions [T, J, 3], local quaternions [T, J, 4], contacts [T, 4].
+
+        ``texts``: TextSpans or tuples ``(start, end, text[, target[, interaction]])``."""
         t = positions.shape[0]
         checks = {
             "positions": (positions, (t, NUM_JOINTS, 3)),
@@ -339,7 +405,7 @@ class DatasetWriter:
             "scene": scene,
             "split": split,
             "length": t,
-            "texts": [[int(a), int(b), str(x)] for a, b, x in texts],
+            "texts": [_as_span(t).to_json() for t in texts],
         }
         self._seqs.append(_PendingSequence(info, arrays))
 

@@ -10,7 +10,8 @@
   to an object, walk to a free spot, turn around, stand still. Paths come from the free-space planner, motions
   from the kinematic synthesiser (scemos_jax/data/synth_motion.py), heights from the scene's surfaces;
 - texts: one per action segment from the templates of scemos_jax/data/texts.py, naming the object and often
-  its colour ("walk to the red chair", "sit down on the couch", "step up onto the platform").
+  its colour ("walk to the red chair", "sit down on the couch", "step up onto the platform"); each annotation
+  also names its target object and interaction kind (scemos_jax/data/format.py).
 
 Every sequence passes a quality gate (:func:`check_motion`: no joint more than 1 cm below the scene's top
 surface, planted feet sliding less than 2 cm/s on average); one that fails is drawn again. ``dataset.json``'s
@@ -56,7 +57,9 @@ class WorldConfig:
         ("idle", 0.5),
     )
     # paths keep 0.33 m from obstacles: the swinging hands and the knees reach that far from the pelvis
-    room: RoomConfig = dataclasses.field(default_factory=lambda: RoomConfig(body_radius=0.33, stand_distance=0.5))
+    # stand spots 0.4 m in front of an object: a walk to it ends inside the evaluation's 0.5 m goal radius
+    # (scemos_jax/evaluation/generation_eval.py) and outside the 0.33 m clearance of the paths
+    room: RoomConfig = dataclasses.field(default_factory=lambda: RoomConfig(body_radius=0.33, stand_distance=0.4))
 
     def __post_init__(self):
         if self.num_scenes < 3:
@@ -257,7 +260,8 @@ def synthesize_sequence(meta: SceneMeta, free: nav.FreeSpace, surface, rng, cfg:
     texts, segments = [], []
     for seg in motion.segments:
         info = script.info[int(seg.tag)]
-        texts.append((seg.start, seg.stop, info["text"]))
+        kind = "walk_to" if seg.kind == "walk" and info["object"] is not None else seg.kind
+        texts.append((seg.start, seg.stop, info["text"], info["object"], kind))
         segments.append(
             {
                 "kind": seg.kind,
@@ -292,13 +296,14 @@ def check_motion(motion: sm.SynthMotion, surface) -> str | None:
 
 
 def _merge_repeats(texts):
-    """Consecutive segments with the same text (the steps of one staircase) become one annotation."""
+    """Consecutive segments with the same text, target and kind (the steps of one staircase) become one
+    annotation ``(start, end, text, target, interaction)``."""
     out = []
-    for a, b, t in texts:
-        if out and out[-1][2] == t and out[-1][1] == a:
-            out[-1] = (out[-1][0], b, t)
+    for a, b, *rest in texts:
+        if out and out[-1][2:] == tuple(rest) and out[-1][1] == a:
+            out[-1] = (out[-1][0], b, *rest)
         else:
-            out.append((a, b, t))
+            out.append((a, b, *rest))
     return [x for x in out if x[1] > x[0]]
 
 

@@ -10,6 +10,7 @@ checkpoints record ``id`` so features of different encoders never mix.
   to 7 x 7 when the model sees more patches. Without a DINOv2 file, :func:`builtin_image_encoder` gives a
   deterministic stand-in, ``builtin-patchstats-v1`` (per-patch colour statistics and a fixed projection,
   itself an ONNX graph), and warns that it is one.
+- ``make_image_encoder("efficientnet-lite0")``: ImageNet EfficientNet-Lite0 (ablation A6), :mod:`.efficientnet`.
 - :class:`TextEncoder`: strings -> :class:`TextFeatures` (token states ``[B, S, C]``, mask ``[B, S]``,
   mean-pooled ``[B, C]``), with a fixed length S. T5 encoders from a user ONNX file + its ``tokenizer.json``;
   the offline default is the real pretrained paraphrase-MiniLM-L3-v2 shipped on PyPI
@@ -356,10 +357,16 @@ def builtin_image_encoder(dim: int = 64, image_size: int = DEFAULT_IMAGE_SIZE, b
 
 
 def make_image_encoder(path: str | os.PathLike | None, **opts) -> ImageEncoder:
-    """An :class:`ImageEncoder` for the ONNX file ``path``, or the built-in stand-in when ``path`` is None
-    (``opts``: ``dim``, ``image_size``, ``batch_size`` for the stand-in; :class:`ImageEncoder`'s otherwise)."""
+    """An :class:`ImageEncoder` for the ONNX file ``path``, the built-in stand-in when ``path`` is None, or the
+    ImageNet EfficientNet-Lite0 encoder for the name ``"efficientnet-lite0"`` (when no such file exists)
+    (``opts``: ``dim``, ``image_size``, ``batch_size`` for the stand-in; ``batch_size`` for EfficientNet-Lite0;
+    :class:`ImageEncoder`'s otherwise)."""
     if path is None:
         return builtin_image_encoder(**opts)
+    if isinstance(path, str) and path == "efficientnet-lite0" and not Path(path).exists():
+        from .efficientnet import efficientnet_lite0_encoder
+
+        return efficientnet_lite0_encoder(**opts)
     return ImageEncoder(path, **opts)
 
 

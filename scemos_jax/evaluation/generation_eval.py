@@ -1,0 +1,293 @@
+"""Evaluation of generated motion (paper Table 1 and Table A.2): ``scemos eval generation``.
+
+For each sampled annotation of the split (by default every annotation of the test split, whose rooms no stage
+saw in training), the run generates from the ground-truth pose at the annotation's first frame, with its text, in
+its room, ``ceil(frames / 80)`` segments (at most ``max_frames / 80``). Two start protocols:
+
+- ``gt`` (default): the ground-truth position and heading;
+- ``random``: the same position with a heading drawn uniformly from the circle, since a user's start rarely
+  faces the goal while ground-truth headings mostly do.
+
+Scores (``metrics`` of the JSON; the same for the ground truth itself under ``ground_truth``):
+
+- ``fid``, ``diversity``, ``r_precision`` (top-1/2/3, pools of 32 distinct texts), ``mm_dist``: HumanML3D's protocol
+  on the embeddings of the learned evaluator (scemos_jax/training/evaluator_run.py). FID compares the generated
+  motions with the ground-truth segments of the same annotations; the ground-truth row's FID is the one between
+  two random halves of the ground truth (the sampling floor at that size). Diversity: 300 random pairs. The
+  sampling metrics are repeated 20 times: ``{"mean", "conf95"}``.
+- ``pfc``: EDGE's physical foot contact score (x 10^4); ``foot_skating_cm_s``: mean horizontal speed of foot
+  joints in contact with the surface under them; ``contact``: fraction of frames whose lowest sole is within
+  5 cm of the surface; ``penetration_mean_mm`` / ``_max_mm``: the body model of scemos_jax/evaluation/metrics.py
+  against the scene's height raster. Per motion, then averaged over motions (max: over all).
+- ``goal_accuracy``: the fraction of motions whose final pelvis ends within 0.5 m (ground plane) of the
+  *footprint* of the annotation's target object (0 inside it), and for annotations without a target, of the
+  ground-truth pelvis at the annotation's last frame. ``goal_accuracy_object`` restricts it to annotations with
+  a target; ``goal_at_start`` is the fraction already within reach at the first frame (what standing still
+  scores); ``goal_distance_m`` the mean final distance.
+- ``scene_violations``: the fraction of all frames whose pelvis is outside the walkable floor rectangle or inside
+  the footprint of a wall or a furniture object it is not meant to touch. Meant to be touched: the target, and
+  any object whose footprint the ground-truth pelvis enters during the annotation (a seat it gets up from).
+- ``direction_cosine``: cosine between the generated and the ground-truth ground-plane displacement from start
+  to end, over the annotations whose ground truth moves at least 0.5 m (does it go the right way).
+
+The evaluator must have been trained on the run's dataset (checked by dataset digest). Deterministic for a seed:
+sample choice, random headings, the generation seeds (``seed + k``) and the metrics' pools. Writes the JSON
+(atomically) and a markdown row (:func:`markdown_rows`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from scemos_jax import io, motion
+from scemos_jax.data.segments import motion_features, pad_motion, segment_index
+from scemos_jax.data.windows import WINDOW
+from scemos_jax.evaluation import generation_metrics as gm
+from scemos_jax.evaluation import metrics
+
+GOAL_RADIUS = 0.5  # m, paper Table A.2
+MIN_DISPLACEMENT = 0.5  # m: annotations whose ground truth moves this far count for direction_cosine
+PROTOCOLS = ("gt", "random")
+COLUMNS = (
+    ("FID", "fid", "{:.3f}"), ("Div.", "diversity", "{:.3f}"), ("R@1", "r_precision.top1", "{:.3f}"),
+    ("R@3", "r_precision.top3", "{:.3f}"), ("MM-Dist", "mm_dist", "{:.3f}"), ("PFC", "pfc", "{:.3f}"),
+    ("Skate (cm/s)", "foot_skating_cm_s", "{:.2f}"), ("Contact", "contact", "{:.3f}"),
+    ("Pen. mean (mm)", "penetration_mean_mm", "{:.1f}"), ("Pen. max (mm)", "penetration_max_mm", "{:.0f}"),
+    ("Goal acc.", "goal_accuracy", "{:.3f}"), ("Goal acc. (object)", "goal_accuracy_object", "{:.3f}"),
+    ("Violations", "scene_violations", "{:.3f}"), ("Dir. cos", "direction_cosine", "{:.2f}"),
+)  # fmt: skip
+
+
+@dataclasses.dataclass
+class Sample:
+    """One annotation to generate for, with what its scores need from the ground truth."""
+
+    seq: int
+    start: int
+    end: int
+    text: int  # index into Dataset.texts
+    scene: str
+    target: str | None
+    pose: tuple[float, float, float]  # start (x, z, heading) used for generation
+    segments: int
+
+
+def sample_annotations(ds, split: str, samples: int | None, seed: int, heading: str, max_frames: int) -> list[Sample]:
+    """The annotations to evaluate (all when ``samples`` is None or larger), in dataset order."""
+    if heading not in PROTOCOLS:
+        raise ValueError(f"heading must be one of {PROTOCOLS}, got {heading!r}")
+    segs = segment_index(ds, split)
+    if len(segs) == 0:
+        raise ValueError(f"{ds.root}: split {split!r} has no annotated segments to generate for")
+    rng = np.random.default_rng([seed, 17])
+    if not samples or samples >= len(segs):
+        chosen = np.arange(len(segs))
+    else:
+        chosen = np.sort(rng.choice(len(segs), samples, replace=False))
+    headings = rng.uniform(-math.pi, math.pi, len(segs))  # drawn for all, so a sample's heading is fixed
+    out = []
+    for k in chosen:
+        si, a, b, tid = (int(v) for v in segs[k])
+        seq = ds.sequences[si]
+        span = next(t for t in seq.texts if (t.start, t.end) == (a, b) and ds.text_index[t.text] == tid)
+        frame = seq.offset + a
+        pose = _pose_at(ds, frame)
+        if heading == "random":
+            pose = (pose[0], pose[1], float(headings[k]))
+        n_seg = int(np.clip(math.ceil((b - a) / WINDOW), 1, max(1, max_frames // WINDOW)))
+        out.append(Sample(si, a, b, tid, seq.scene, span.target, pose, n_seg))
+    return out
+
+
+def _pose_at(ds, frame: int) -> tuple[float, float, float]:
+    from scemos_jax.rotations import quat_to_rot6d
+
+    pos = np.asarray(ds.positions[frame : frame + 1])[None]  # [1, 1, J, 3]
+    rot = quat_to_rot6d(np.asarray(ds.rotations[frame : frame + 1])).astype(np.float32)[None]
+    x, z, h = motion.start_pose(pos, rot)[0]
+    return float(x), float(z), float(h)
+
+
+class _SceneInfo:
+    """Per scene: the height raster and the footprints the violation and goal scores need."""
+
+    def __init__(self, ds, scene: str, raster_cell: float):
+        from scemos_jax.scene.raster import scene_raster
+
+        self.meta = ds.scene_meta(scene)
+        cache = ds.root / "cache" / "rasters" / f"{scene}.raster-{raster_cell * 1000:g}mm.npz"
+        self.raster = scene_raster(ds.scene_mesh_path(scene), raster_cell, cache=cache)
+        objs = [o for o in self.meta.objects if o.label != "floor"]
+        self.names = [o.name for o in objs]
+        self.lo = np.asarray([np.asarray(o.box_min)[[0, 2]] for o in objs], np.float64).reshape(-1, 2)
+        self.hi = np.asarray([np.asarray(o.box_max)[[0, 2]] for o in objs], np.float64).reshape(-1, 2)
+
+    def exempt(self, target: str | None, gt_pelvis_xz: np.ndarray) -> np.ndarray:
+        """[K] bool: the target and every object whose footprint the ground-truth pelvis enters."""
+        inside = ((gt_pelvis_xz[:, None] > self.lo[None]) & (gt_pelvis_xz[:, None] < self.hi[None])).all(-1).any(0)
+        return inside | np.asarray([n == target for n in self.names], bool)
+
+    def violations(self, pelvis_xz: np.ndarray, exempt: np.ndarray) -> np.ndarray:
+        return gm.scene_violation_frames(pelvis_xz, np.asarray(self.meta.floor_min), np.asarray(self.meta.floor_max),
+                                         self.lo, self.hi, exempt)  # fmt: skip
+
+    def goal_distance(self, target: str | None, xz: np.ndarray, gt_end_xz: np.ndarray) -> float:
+        if target is None:
+            return float(np.linalg.norm(np.asarray(xz) - gt_end_xz))
+        k = self.names.index(target)
+        return float(gm.footprint_distance(np.asarray(xz, np.float64), self.lo[k], self.hi[k]))
+
+
+def _motion_scores(positions: list[np.ndarray], samples: list[Sample], scenes: dict, ds) -> dict:
+    """Physical, goal, violation and direction scores of world motions [T_k, J, 3], one per sample."""
+    per = {k: [] for k in ("skate", "contact", "pen_mean", "pen_max", "goal", "goal0", "viol", "frames", "cos")}
+    has_target = np.asarray([s.target is not None for s in samples])
+    for pos, s in zip(positions, samples):
+        info = scenes[s.scene]
+        seq = ds.sequences[s.seq]
+        gt = np.asarray(ds.positions[seq.offset + s.start : seq.offset + s.end, 0][:, [0, 2]], np.float64)
+        per["skate"].append(gm.foot_skating(pos, info.raster))
+        per["contact"].append(metrics.foot_contact_score(pos, info.raster))
+        pen = metrics.penetration(pos, info.raster)
+        per["pen_mean"].append(pen["mean_mm"])
+        per["pen_max"].append(pen["max_mm"])
+        per["goal"].append(info.goal_distance(s.target, pos[-1, 0, [0, 2]], gt[-1]))
+        per["goal0"].append(info.goal_distance(s.target, pos[0, 0, [0, 2]], gt[-1]))
+        v = info.violations(np.asarray(pos[:, 0, [0, 2]], np.float64), info.exempt(s.target, gt))
+        per["viol"].append(float(v.sum()))
+        per["frames"].append(len(pos))
+        d_gt, d = gt[-1] - gt[0], pos[-1, 0, [0, 2]] - pos[0, 0, [0, 2]]
+        if np.linalg.norm(d_gt) >= MIN_DISPLACEMENT:
+            per["cos"].append(float(d @ d_gt / max(np.linalg.norm(d) * np.linalg.norm(d_gt), 1e-9)))
+    goal = np.asarray(per["goal"])
+    return {
+        "pfc": gm.pfc_score(positions),
+        "foot_skating_cm_s": float(np.mean(per["skate"])),
+        "contact": float(np.mean(per["contact"])),
+        "penetration_mean_mm": float(np.mean(per["pen_mean"])),
+        "penetration_max_mm": float(np.max(per["pen_max"])),
+        "goal_accuracy": gm.goal_accuracy(goal, GOAL_RADIUS),
+        "goal_accuracy_object": gm.goal_accuracy(goal[has_target], GOAL_RADIUS) if has_target.any() else None,
+        "goal_at_start": gm.goal_accuracy(np.asarray(per["goal0"]), GOAL_RADIUS),
+        "goal_distance_m": float(goal.mean()),
+        "scene_violations": float(np.sum(per["viol"]) / np.sum(per["frames"])),
+        "direction_cosine": float(np.mean(per["cos"])) if per["cos"] else None,
+        "direction_samples": len(per["cos"]),
+        "per_sample_goal_distance_m": [round(float(g), 3) for g in goal],
+    }
+
+
+def _embedding_scores(ev, motion_emb, text_emb, text_ids, reference_emb, seed: int) -> dict:
+    from scemos_jax.training.evaluator_run import R_PRECISION_REPEATS, half_split_fid, text_motion_metrics
+
+    out = text_motion_metrics(motion_emb, text_emb, text_ids, seed=seed)
+    out["diversity"] = gm.repeated(lambda rng: gm.diversity(motion_emb, 300, rng), R_PRECISION_REPEATS, seed)["value"]
+    out["fid"] = (
+        half_split_fid(motion_emb, seed) if reference_emb is None else gm.frechet_distance(motion_emb, reference_emb)
+    )
+    return out
+
+
+def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = "test", samples: int | None = None,
+                        seed: int = 0, heading: str = "gt", refine: bool = True, guidance: float = 2.0,
+                        name: str | None = None, progress: bool = True, generator=None) -> dict:  # fmt: skip
+    """Generates for the split's annotations with the run in ``run`` and scores it (module docstring)."""
+    from scemos_jax.generation import Generator
+    from scemos_jax.training.evaluator_run import load_evaluator
+
+    t0 = time.perf_counter()
+    gen = generator or Generator.load(run)
+    ds = gen.dataset
+    ev = load_evaluator(evaluator)
+    ev.check_dataset(ds, f"the run {run}")
+    todo = sample_annotations(ds, split, samples, seed, heading, ev.max_frames)
+    scenes = {s: _SceneInfo(ds, s, gen.raster_cell) for s in sorted({x.scene for x in todo})}
+    norm = ds.normalizer
+    gen_pos, feats, frames = [], [], []
+    timings = {}
+    for k, s in enumerate(tqdm(todo, desc=f"generate {split} ({heading} headings)", disable=not progress)):
+        result, _ = gen.generate(s.scene, ds.texts[s.text], start=s.pose, segments=s.segments, seed=seed + k,
+                                 guidance=guidance, refine=refine)  # fmt: skip
+        gen_pos.append(np.asarray(result.positions, np.float64))
+        p, r, c, m = pad_motion(result.positions, result.rotations, result.contacts, ev.max_frames)
+        f = motion_features(p, r, c, m)
+        feats.append(np.where(m[:, None], norm.normalize(f), 0.0).astype(np.float32))
+        frames.append(m)
+        for key, v in result.timings.items():
+            timings[key] = timings.get(key, 0.0) + v
+    segs = np.asarray([(s.seq, s.start, s.end, s.text) for s in todo], np.int64)
+    text_ids = segs[:, 3]
+    gt_emb = ev.embed_segments(segs)
+    text_emb = ev.embed_texts(text_ids)
+    gen_emb = ev.embed_motions(np.stack(feats), np.stack(frames))
+    gt_pos = [np.asarray(ds.positions[ds.sequences[s.seq].offset + s.start : ds.sequences[s.seq].offset + s.end],
+                         np.float64) for s in todo]  # fmt: skip
+    record = {
+        "name": name or Path(run).name,
+        "run": str(run),
+        "evaluator": str(evaluator),
+        "dataset": str(ds.root),
+        "split": split,
+        "heading": heading,
+        "refine": bool(refine),
+        "guidance": guidance,
+        "seed": seed,
+        "num_samples": len(todo),
+        "evaluator_step": int(ev.state.step),
+        "planner_step": int(gen.plan_state.step),
+        "metrics": _embedding_scores(ev, gen_emb, text_emb, text_ids, gt_emb, seed)
+        | _motion_scores(gen_pos, todo, scenes, ds),
+        "ground_truth": _embedding_scores(ev, gt_emb, text_emb, text_ids, None, seed)
+        | _motion_scores(gt_pos, todo, scenes, ds),
+        "generation_seconds": {k: round(v, 2) for k, v in timings.items()},
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    return record
+
+
+def _get(m: dict, key: str):
+    for part in key.split("."):
+        m = m.get(part) if isinstance(m, dict) else None
+    return m["mean"] if isinstance(m, dict) and "mean" in m else m
+
+
+def markdown_header() -> str:
+    names = ["Row", "Starts"] + [c[0] for c in COLUMNS]
+    return "| " + " | ".join(names) + " |\n|" + "---|" * len(names)
+
+
+def markdown_row(label: str, heading: str, metrics_: dict) -> str:
+    cells = []
+    for _, key, fmt in COLUMNS:
+        v = _get(metrics_, key)
+        cells.append("-" if v is None else fmt.format(v))
+    return f"| {label} | {heading} | " + " | ".join(cells) + " |"
+
+
+def markdown_rows(record: dict, ground_truth: bool = True) -> str:
+    """The record's row (and the ground truth's, first) in the :func:`markdown_header` table."""
+    rows = [markdown_row("ground truth", record["heading"], record["ground_truth"])] if ground_truth else []
+    rows.append(markdown_row(record["name"], record["heading"], record["metrics"]))
+    return "\n".join(rows)
+
+
+def eval_generation_main(run, evaluator, out, *, split="test", samples=None, seed=0, heading="gt", refine=True,
+                         guidance=2.0, name=None, progress=True) -> int:  # fmt: skip
+    """What ``scemos eval generation`` runs: writes ``out`` (JSON) and ``out`` with ``.md`` (the table rows)."""
+    record = evaluate_generation(run, evaluator, split=split, samples=samples, seed=seed, heading=heading,
+                                 refine=refine, guidance=guidance, name=name, progress=progress)  # fmt: skip
+    out = Path(out)
+    io.write_json(out, record)
+    table = markdown_header() + "\n" + markdown_rows(record) + "\n"
+    io.write_bytes(out.with_suffix(".md"), table.encode())
+    print(f"{record['name']} on {split} ({record['num_samples']} annotations, {heading} headings, "
+          f"refine={record['refine']}) in {record['seconds']} s:")  # fmt: skip
+    print(table, end="")
+    print(f"wrote {out} and {out.with_suffix('.md')}")
+    return 0
