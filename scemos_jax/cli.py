@@ -89,7 +89,7 @@ def cmd_data_prepare(args) -> int:
     ds = load_dataset(args.dir)
     image = make_image_encoder(args.image_encoder)
     text = make_text_encoder(args.text_encoder, tokenizer=args.tokenizer)
-    render = {"resolution": args.resolution, "spp": args.spp}
+    render = {"resolution": args.resolution, "spp": args.spp, **({"view": args.view} if args.view != "corner" else {})}
     summary = prepare(ds, image_encoder=image, text_encoder=text, cell=args.view_cell, render_opts=render)
     for k, v in summary.items():
         print(f"{k:>14}: {v}")
@@ -142,7 +142,8 @@ def cmd_train(args) -> int:
 
 def cmd_eval(args) -> int:
     fn = _resolve(EVAL_STAGES[args.stage])
-    fn(args.workdir, args.split, batch_size=args.batch_size, progress=not args.no_progress)
+    extra = {"refiner": args.refiner} if getattr(args, "refiner", None) else {}
+    fn(args.workdir, args.split, batch_size=args.batch_size, progress=not args.no_progress, **extra)
     return 0
 
 
@@ -208,6 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--text-encoder", type=Path, default=None, help="T5 ONNX file (default: MiniLM-L3, offline)")
     q.add_argument("--tokenizer", type=Path, default=None, help="tokenizer.json of --text-encoder")
     q.add_argument("--view-cell", type=float, default=0.5, help="one BEV view per visited cell of this size (m)")
+    q.add_argument("--view", default="corner", choices=("corner", "ego"),
+                   help="corner: the paper's room-corner camera; ego: top-down, turned with the body")  # fmt: skip
     q.add_argument("--resolution", type=int, default=224)
     q.add_argument("--spp", type=int, default=16)
     q.set_defaults(func=cmd_data_prepare)
@@ -260,6 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--split", default="test", choices=("train", "val", "test"))
         q.add_argument("--batch-size", type=int, default=None, help="windows per batch (default: the config's)")
         q.add_argument("--no-progress", action="store_true")
+        if stage == "tokenizer":
+            q.add_argument(
+                "--refiner", type=Path, default=None, help="a refiner workdir: score with its root (Table 2 A7)"
+            )
         q.set_defaults(func=cmd_eval)
     q = ev.add_parser("generation", help="generate for a split's annotations and score it (paper Tables 1, A.2)")
     q.add_argument("--run", type=Path, required=True, help="folder with tokenizer/, planner/, refiner/ runs")

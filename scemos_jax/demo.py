@@ -4,12 +4,15 @@
 2. prepare the scene cues: height rasters, BEV views and their features, text features;
 3. train the tokenizer, evaluate it on the test split (MPJPE, MPJVE, contact, penetration);
 4. train the planner on the tokenizer's codes, and the trajectory refiner;
-5. generate motions for a few prompts in a held-out (test) scene, naming objects that are there; write the
+5. train the text-motion evaluator and score generation on the test split's annotations (``scemos eval
+   generation``: FID, diversity, R-precision, MM-Dist, PFC, foot skating, contact, penetration, goal accuracy,
+   scene violations; ground-truth and random start headings);
+6. generate motions for a few prompts in a held-out (test) scene, naming objects that are there; write the
    animations, and report the distance from the end of each motion to the named object.
 
 Every step resumes: a finished step is skipped (its output exists), an interrupted training run continues from
 its last checkpoint. Outputs go to ``OUT`` (default ``demo_out``): ``world/``, ``run/{tokenizer,planner,
-refiner}/``, ``generated/<k>/``, ``report.json`` and ``report.md``.
+refiner}/``, ``evaluator/``, ``eval/<gt|random>.json``, ``generated/<k>/``, ``report.json`` and ``report.md``.
 """
 
 from __future__ import annotations
@@ -32,10 +35,23 @@ class DemoConfig:
     tokenizer: str = "experiments/tokenizer/ours.py:cpu"
     planner: str = "experiments/planner/default.py:demo"
     refiner: str = "experiments/refiner/default.py:demo"
+    evaluator: str = "experiments/evaluator/default.py:cpu"
     tokenizer_steps: int = 1000
     planner_steps: int = 300
     refiner_steps: int = 400
+    evaluator_steps: int = 400
+    eval_samples: int = 0  # test annotations scored by the generation evaluation (0: all)
     prompts: int = 3
+
+
+def _exp(spec: str) -> str:
+    """An experiment config spec relative to the repository (``experiments/...``) as an absolute one, so the demo
+    runs from any working directory."""
+    path, sep, arg = spec.partition(":")
+    p = Path(path)
+    if not p.is_absolute() and not p.exists():
+        p = Path(__file__).resolve().parents[1] / p
+    return f"{p}{sep}{arg}"
 
 
 def _log(msg: str) -> None:
@@ -104,7 +120,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         ds = load_dataset(data)
         _log(f"using the existing world at {data}")
     except DatasetError:
-        _log(f"1/5 building the synthetic world ({cfg.num_scenes} scenes x {cfg.sequences_per_scene} sequences)")
+        _log(f"1/6 building the synthetic world ({cfg.num_scenes} scenes x {cfg.sequences_per_scene} sequences)")
         world = WorldConfig(num_scenes=cfg.num_scenes, sequences_per_scene=cfg.sequences_per_scene)
         ds = timed("world", lambda: build_world(data, world, seed=cfg.seed, overwrite=True))
     cli_main(["data", "info", str(data)])
@@ -115,7 +131,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     viz.animate(mesh, meta, pos, out / "world_sequence.gif", every=3, caption=seq.texts[0].text if seq.texts else None)
 
     # 2. scene cues
-    _log("2/5 preparing height rasters, BEV views and text features (cached)")
+    _log("2/6 preparing height rasters, BEV views and text features (cached)")
     report["prepare"] = timed("prepare", lambda: prepare(ds))
 
     # 3-4. the three stages
@@ -127,8 +143,8 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         ("refiner", train_refiner_main, cfg.refiner, [*d, f"--config.train.steps={cfg.refiner_steps}"]),
     )
     for k, (name, fn, spec, overrides) in enumerate(stages):
-        _log(f"{3 + (k > 0)}/5 training the {name} ({spec})")
-        status = timed(f"train_{name}", lambda fn=fn, spec=spec, name=name, ov=overrides: fn(spec, run / name, ov))
+        _log(f"{3 + (k > 0)}/6 training the {name} ({spec})")
+        status = timed(f"train_{name}", lambda fn=fn, s=spec, name=name, ov=overrides: fn(_exp(s), run / name, ov))
         if status != 0:
             raise RuntimeError(f"training the {name} stopped with status {status}; run the demo again to continue")
         report[f"{name}_final_metrics"] = _last_metrics(run / name)
@@ -138,8 +154,31 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
             rec = json.loads(eval_path(run / name, "test").read_text())
             report["tokenizer_test"] = {k: rec[k] for k in rec if k not in ("config",)}
 
-    # 5. generation in a held-out scene
-    _log("5/5 generating in a held-out scene")
+    # 5. the evaluator and the evaluation of generation on the test split
+    from scemos_jax.evaluation.generation_eval import evaluate_generation
+    from scemos_jax.training.evaluator_run import evaluate_evaluator, train_evaluator_main
+
+    _log(f"5/6 training the text-motion evaluator ({cfg.evaluator}) and scoring generation on the test split")
+    ev_dir = out / "evaluator"
+    ev_over = [*d, f"--config.train.steps={cfg.evaluator_steps}"]
+    status = timed("train_evaluator", lambda: train_evaluator_main(_exp(cfg.evaluator), ev_dir, ev_over))
+    if status != 0:
+        raise RuntimeError(f"training the evaluator stopped with status {status}; run the demo again to continue")
+    report["evaluator_test"] = timed("eval_evaluator", lambda: evaluate_evaluator(ev_dir, "test", progress=False))
+    report["evaluation"] = {}
+    for heading in ("gt", "random"):
+        path = out / "eval" / f"{heading}.json"
+        if not path.exists():
+            rec = timed(f"eval_generation_{heading}", lambda h=heading: evaluate_generation(
+                run, ev_dir, samples=cfg.eval_samples or None, seed=cfg.seed, heading=h, name="demo"))  # fmt: skip
+            write_json(path, rec)
+        report["evaluation"][heading] = json.loads(path.read_text())
+        m = report["evaluation"][heading]["metrics"]
+        _log(f"  {heading} headings: goal accuracy {m['goal_accuracy']:.3f}, scene violations "
+             f"{m['scene_violations']:.3f}, R-precision top-1 {m['r_precision']['top1']['mean']:.3f}")  # fmt: skip
+
+    # 6. generation in a held-out scene
+    _log("6/6 generating in a held-out scene")
     gen = Generator.load(run)
     test_scene = next(s.id for s in ds.scenes if s.split == "test")
     tmeta = ds.scene_meta(test_scene)
@@ -176,6 +215,18 @@ def _markdown(r: dict) -> str:
     t = r.get("tokenizer_test", {}).get("metrics", {})
     if t:
         lines += ["", "tokenizer on the test split: " + ", ".join(f"{k} {v:.3f}" for k, v in t.items())]
+    ev = r.get("evaluator_test")
+    if ev:
+        rp = ev["metrics"]["r_precision"]
+        lines += ["", f"evaluator on the real test motions: R-precision top-1 {rp['top1']['mean']:.3f}, top-3 "
+                      f"{rp['top3']['mean']:.3f} (the ceiling of the rows below)"]  # fmt: skip
+    if r.get("evaluation"):
+        from scemos_jax.evaluation.generation_eval import markdown_header, markdown_row
+
+        lines += ["", "generation on the test split's annotations (scemos eval generation):", "", markdown_header()]
+        for heading, rec in r["evaluation"].items():
+            lines += [markdown_row("ground truth", heading, rec["ground_truth"]),
+                      markdown_row("demo", heading, rec["metrics"])]  # fmt: skip
     lines += ["", "| prompt | object | start distance (m) | end distance (m) |", "|---|---|---|---|"]
     for g in r.get("generation", []):
         lines.append(f"| {g['prompt']} | {g['object']} | {g['start_distance_m']} | {g['end_distance_m']} |")

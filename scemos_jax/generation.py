@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 
@@ -77,7 +76,8 @@ def make_causal_decoder(stage):
 
 
 # The image encoders that ship with the package, by the start of their id: what make_image_encoder takes
-NAMED_IMAGE_ENCODERS = {"builtin-patchstats-v1-": None, "efficientnet-lite0-": "efficientnet-lite0"}
+NAMED_IMAGE_ENCODERS = {"builtin-patchstats-v1-": None, "efficientnet-lite0-": "efficientnet-lite0",
+                        "dinov2-vits14-imgfocus-": "dinov2-imgfocus"}  # fmt: skip
 
 
 def _named_encoder(encoder_id: str):
@@ -100,13 +100,32 @@ class Scene:
     floor_min: tuple[float, float]
     floor_max: tuple[float, float]
 
-    def check_start(self, x: float, z: float, margin: float = 0.2) -> None:
+    def check_start(self, x: float, z: float, margin: float = 0.2, furniture: bool = True) -> None:
+        """Refuses a start outside the walkable floor (``margin`` m from the walls) or, with ``furniture``,
+        inside the footprint of an object of the scene's metadata (the object is named, with the nearest spot
+        outside it)."""
         lo, hi = self.floor_min, self.floor_max
         if not (lo[0] + margin <= x <= hi[0] - margin and lo[1] + margin <= z <= hi[1] - margin):
             raise GenerationError(
                 f"start position ({x:.2f}, {z:.2f}) is outside the room {self.name!r}: its floor spans x "
                 f"{lo[0]:.2f}..{hi[0]:.2f}, z {lo[1]:.2f}..{hi[1]:.2f} (keep {margin} m from the walls)"
             )
+        if not furniture or self.meta is None:
+            return
+        for o in self.meta.objects:
+            if o.label in ("floor", "wall"):
+                continue
+            (x0, _, z0), (x1, _, z1) = o.box_min, o.box_max
+            if x0 < x < x1 and z0 < z < z1:
+                # the nearest point just outside the footprint, on the side the start is closest to
+                sides = [(x - x0, (x0 - margin, z)), (x1 - x, (x1 + margin, z)), (z - z0, (x, z0 - margin)),
+                         (z1 - z, (x, z1 + margin))]  # fmt: skip
+                spot = min(sides)[1]
+                raise GenerationError(
+                    f"start position ({x:.2f}, {z:.2f}) is inside the {o.color_name} {o.label} {o.name!r} of "
+                    f"{self.name!r} (footprint x {x0:.2f}..{x1:.2f}, z {z0:.2f}..{z1:.2f}); start beside it, "
+                    f"e.g. --start {spot[0]:.2f},{spot[1]:.2f},<heading>"
+                )
 
 
 def load_scene(scene: str | Path, dataset=None, raster_cell: float = 0.02) -> Scene:
@@ -270,10 +289,14 @@ class Generator:
         top_k: int | None = None,
         greedy: bool = True,
         refine: bool = True,
+        allow_inside: bool = False,
     ) -> tuple[GenerationResult, Scene]:
-        """Generates ``segments`` x 80 frames for ``text`` in ``scene`` from ``start`` = (x, z, heading)."""
+        """Generates ``segments`` x 80 frames for ``text`` in ``scene`` from ``start`` = (x, z, heading).
+
+        A start inside a piece of furniture is refused (GenerationError naming it) unless ``allow_inside`` (the
+        evaluation starts seated annotations, "stand up", where the data's pelvis is)."""
         from scemos_jax.data.planner_data import image_input, pose_channels
-        from scemos_jax.scene.bev import choose_camera, render_bev
+        from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
 
         if not isinstance(text, str) or not text.strip():
             raise GenerationError("the prompt is empty: describe the motion, e.g. 'walk to the chair and sit down'")
@@ -283,7 +306,7 @@ class Generator:
         if start is None:
             start = self._default_start(sc, seed)
         x, z, h = (float(v) for v in start)
-        sc.check_start(x, z)
+        sc.check_start(x, z, furniture=not allow_inside)
         context = self.tok_stage.make_context(rasters=sc.stack)
         timings = {"render": 0.0, "encoders": 0.0, "plan": 0.0, "decode": 0.0, "refine": 0.0}
         t = time.perf_counter()
@@ -294,14 +317,12 @@ class Generator:
         for s in range(segments):
             starts.append((x, z, h))
             t = time.perf_counter()
-            cam_opts = {k: v for k, v in self.render_opts.items() if k in ("height", "inset", "fov", "resolution")}
-            cam = choose_camera(sc.mesh, sc.meta, (x, z), **cam_opts)
+            cam = view_camera(sc.mesh, sc.meta, (x, z), h, **self.render_opts)
             img = render_bev(sc.mesh, sc.meta, (x, z), camera=cam, **self.render_opts)
             timings["render"] += time.perf_counter() - t
             t = time.perf_counter()
             feats = self.image_encoder.encode(img[None])
-            d = np.asarray(cam.target) - np.asarray(cam.origin)
-            pose = pose_channels(np.array([[x, z, h]]), np.array([[x, z]]), np.array([math.atan2(d[0], d[2])]))
+            pose = pose_channels(np.array([[x, z, h]]), np.array([[x, z]]), np.array([camera_yaw(cam)]))
             image = image_input(feats, pose)
             timings["encoders"] += time.perf_counter() - t
             t = time.perf_counter()

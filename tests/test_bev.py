@@ -135,3 +135,24 @@ def test_settings_id_names_everything():
     a = bev.bev_settings_id(variant="llvm_ad_rgb")
     assert a == f"bev-v{bev.BEV_VERSION}-llvm_ad_rgb-r224-fov60-h2.8-in0.3-spp16-s0-m1"
     assert bev.bev_settings_id(variant="llvm_ad_rgb", spp=32) != a
+
+
+def test_ego_camera_turns_with_the_body():
+    """Ego view: the body's forward is the top of the image and its left (local +X) the image's left, whatever
+    the heading; the camera's yaw is the heading."""
+    for h in (0.0, 1.0, -2.5):
+        cam = bev.ego_camera((1.0, 2.0), h, resolution=64)
+        fwd = np.array([np.sin(h), 0.0, np.cos(h)])
+        left = np.array([np.cos(h), 0.0, -np.sin(h)])  # rotate_y(+X, h)
+        at = np.array([1.0, 0.0, 2.0])
+        (c0, r0), _ = cam.project(at)
+        (c1, r1), _ = cam.project(at + 2 * fwd)
+        (c2, r2), _ = cam.project(at + 2 * left)
+        assert (c0, r0) == pytest.approx((32.0, 32.0)) and r1 < r0 - 5 and c1 == pytest.approx(c0, abs=1e-6)
+        assert c2 < c0 - 5 and r2 == pytest.approx(r0, abs=1e-6)
+        assert bev.camera_yaw(cam) == pytest.approx(h)
+    with pytest.raises(ValueError, match="needs the character's heading"):
+        bev.view_camera(None, None, (0.0, 0.0), view="ego")
+    assert bev.bev_settings_id(view="ego", variant="scalar_rgb").endswith("-ego")
+    assert "h6-" in bev.bev_settings_id(view="ego", variant="scalar_rgb")
+    assert not bev.bev_settings_id(variant="scalar_rgb").endswith("-ego")

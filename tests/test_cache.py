@@ -87,3 +87,26 @@ def test_views_resumable_keyed_and_looked_up(world, monkeypatch):
         C.find_view_cache(world)
     with pytest.raises(C.CacheError, match="no BEV view"):
         views.view_of(["room_0000"], np.array([[100.0, 100.0]]))
+
+
+def test_ego_views_are_looked_up_by_cell_and_heading(world):
+    enc = builtin_image_encoder(dim=28)
+    cells = C.visited_cells(world, ego=True)
+    assert {len(c) for c in cells} == {4} and len(cells) > len(C.visited_cells(world))  # several bins per cell
+    views = C.prepare_views(world, enc, render_opts={**RENDER, "view": "ego"}, progress=False)
+    assert views.ego and len(views.views) == len(cells)
+    seq = world.sequences[0]
+    from scemos_jax.data.planner_data import window_starts
+
+    starts = window_starts(world, window_index(world, "train", 80, 20)[:6])
+    rows = views.view_of([seq.scene] * len(starts), starts[:, :2], starts[:, 2])
+    yaw = views.camera_yaw(rows)
+    # the view of a start is turned to the centre of its heading's 45-degree bin
+    assert np.all(np.abs(np.angle(np.exp(1j * (yaw - starts[:, 2])))) <= np.pi / C.HEADING_BINS + 1e-6)
+    with pytest.raises(ValueError, match="pass headings"):
+        views.view_of([seq.scene], starts[:1, :2])
+    # a corner cache of the same encoder beside it: the view picks one
+    C.prepare_views(world, enc, render_opts=RENDER, progress=False)
+    assert not C.find_view_cache(world, enc.id, "corner").ego and C.find_view_cache(world, enc.id, "ego").ego
+    with pytest.raises(C.CacheError, match="found 2"):
+        C.find_view_cache(world, enc.id)

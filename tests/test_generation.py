@@ -159,3 +159,50 @@ def test_eval_generation_end_to_end(run, evaluator, tmp_path):
     a7 = json.loads(raw.read_text())
     assert a7["refine"] is False and a7["name"] == "A7" and a7["metrics"] != m
     assert a7["ground_truth"]["goal_accuracy"] == 1.0  # the ground truth is scored from its own poses
+
+
+def test_tokenizer_eval_with_the_refiner_changes_only_the_root(run):
+    """Table 2's A7 row: the reconstruction scored with and without the refiner's root trajectory."""
+    from scemos_jax.evaluation.tokenizer_eval import evaluate_tokenizer
+
+    run_dir, _ = run
+    plain = evaluate_tokenizer(run_dir / "tokenizer", "test", progress=False, write=False)
+    refined = evaluate_tokenizer(run_dir / "tokenizer", "test", progress=False, refiner=run_dir / "refiner")
+    assert refined["refiner"] == str(run_dir / "refiner") and plain["refiner"] is None
+    assert (run_dir / "tokenizer" / "eval_test_refined.json").exists()
+    assert refined["metrics"]["mpjpe_local_mm"] == pytest.approx(plain["metrics"]["mpjpe_local_mm"], abs=1e-3)
+    assert refined["metrics"]["root_error_mm"] != pytest.approx(plain["metrics"]["root_error_mm"], abs=1e-3)
+
+
+def test_a_moved_run_folder_generates_from_any_directory(run, tmp_path, monkeypatch):
+    """The run and its dataset moved together, and the command run from another folder: the configs' paths
+    (absolute, to the old place) are found again relative to the run (paths.json)."""
+    import shutil
+
+    run_dir, ds = run
+    moved = tmp_path / "moved"
+    shutil.copytree(run_dir.parent, moved, ignore=shutil.ignore_patterns("evaluator"))
+    old = run_dir.parent / "world"
+    hidden = run_dir.parent / "world-away"
+    old.rename(hidden)  # the old place is gone
+    try:
+        elsewhere = tmp_path / "elsewhere"
+        elsewhere.mkdir()
+        monkeypatch.chdir(elsewhere)
+        gen = Generator.load(moved / "run")
+        assert gen.dataset.root == (moved / "world").resolve()
+        result, _ = gen.generate(ds.scene_ids[-1], "walk to the chair", seed=0)
+        assert result.positions.shape == (80, 22, 3) and np.isfinite(result.positions).all()
+    finally:
+        hidden.rename(old)
+
+
+def test_a_start_inside_furniture_is_refused_with_the_object_named(gen, run):
+    _, ds = run
+    scene = ds.scene_ids[-1]
+    obj = next(o for o in ds.scene_meta(scene).objects if o.label not in ("floor", "wall"))
+    cx, cz = (obj.box_min[0] + obj.box_max[0]) / 2, (obj.box_min[2] + obj.box_max[2]) / 2
+    with pytest.raises(GenerationError, match=rf"inside the {obj.color_name} {obj.label} '{obj.name}'.*--start"):
+        gen.generate(scene, "walk to the door", start=(cx, cz, 0.0))
+    result, _ = gen.generate(scene, "stand up", start=(cx, cz, 0.0), allow_inside=True)  # a seated start
+    assert result.positions.shape == (80, 22, 3)

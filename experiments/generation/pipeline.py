@@ -1,21 +1,18 @@
-"""The Table 1 pipeline at CPU size: one world, the run folders of every row, the evaluator and the evaluations.
+"""The Table 1 pipeline at CPU size: one world, the run folder of every row, the evaluator and the evaluations.
 
-    python experiments/generation/pipeline.py --out runs/table1 [--scenes 16] [--seed 0] [--steps-scale 1.0]
-        [--only world,prepare,ours,a5,a6,evaluator,eval]
+    python experiments/generation/pipeline.py --out runs/table1 [--scenes 16] [--seed 0]
+        [--rows ours,a5_single_stage,a6_efficientnet,a7_no_refiner] [--skip-eval] [--results DIR]
 
 Every step resumes (a finished step is skipped, an interrupted training run continues from its checkpoint), so
-re-running the same command finishes the job. Layout under ``--out``::
+re-running the same command finishes the job. The rows are the files beside this one (common.py says what a
+row holds). Layout under ``--out``::
 
-    world/                     the synthetic world (scemos data synth), prepared (rasters, views, texts)
-    ours/{tokenizer,planner,refiner}/      ours: scene-aware tokenizer, DINOv2-slot image features
-    a5/{tokenizer,planner,refiner}/        A5: the planner over the scene-agnostic (A1) tokenizer
-    a6/{tokenizer,planner,refiner}/        A6: the planner on EfficientNet-Lite0 (ImageNet) view features
-    evaluator/                             the text-motion evaluator (scemos train evaluator)
-    eval/<row>-<protocol>.json             scemos eval generation outputs (committed copies: results/)
+    world/                        the synthetic world (scemos data synth), prepared (rasters, views, texts)
+    <row folder>/{tokenizer,planner,refiner}/   a row's run folder (shared stages are linked or copied)
+    evaluator/                    the text-motion evaluator (scemos train evaluator) and its eval_test.json
+    eval/<row>-<gt|random>.json   scemos eval generation outputs, copied to --results (committed)
 
-The rows share what they do not ablate: a5 and a6 take ours' refiner (a copy), a6 ours' tokenizer (a link).
-A7 is ours evaluated with ``--no-refine``. The commands each step runs are printed, so any step can be re-run by
-hand.
+Every command is printed as it runs, so any step can be repeated by hand.
 """
 
 from __future__ import annotations
@@ -29,18 +26,19 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+HERE = Path(__file__).resolve().parent
 EXP = ROOT / "experiments"
-STEPS = ("world", "prepare", "ours", "a5", "a6", "evaluator", "eval")
+ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner")
 
 
 def log(msg: str) -> None:
     print(f"[table1 {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def scemos(*args: str) -> None:
-    cmd = [sys.executable, "-m", "scemos_jax.cli", *map(str, args)]
+def scemos(*args) -> None:
     log("$ scemos " + " ".join(map(str, args)))
-    subprocess.run(cmd, check=True)
+    subprocess.run([sys.executable, "-m", "scemos_jax.cli", *map(str, args)], check=True, cwd=ROOT)
 
 
 def trained(workdir: Path, steps: int) -> bool:
@@ -49,75 +47,95 @@ def trained(workdir: Path, steps: int) -> bool:
 
 
 def train(stage: str, config: str, workdir: Path, steps: int, *overrides: str) -> None:
-    if trained(workdir, steps):
+    if steps and trained(workdir, steps):
         log(f"{workdir} is trained to step {steps}")
         return
-    scemos("train", stage, "--config", config, "--workdir", workdir, f"--config.train.steps={steps}", *overrides,
-           "--no-progress")  # fmt: skip
+    if not steps and (workdir / "checkpoints").is_dir() and any((workdir / "checkpoints").iterdir()):
+        log(f"{workdir} is trained")
+        return
+    extra = [f"--config.train.steps={steps}"] if steps else []
+    scemos("train", stage, "--config", ROOT / config, "--workdir", workdir, *extra, *overrides, "--no-progress")
+
+
+def share(out: Path, row, stage: str, link: bool) -> None:
+    """A stage another row trained: a relative link (tokenizer: its token cache stays in one place) or a copy."""
+    dest, src = out / row.folder / stage, out / row.shares[stage] / stage
+    if dest.exists() or dest.is_symlink() or row.shares[stage] == row.folder:
+        return
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if link:
+        os.symlink(os.path.relpath(src, dest.parent), dest)
+    else:
+        shutil.copytree(src, dest)
 
 
 def main(argv=None) -> int:
+    from scemos_jax.config import load_config
+    from scemos_jax.features.encoders import make_image_encoder
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("runs/table1"))
     p.add_argument("--scenes", type=int, default=16)
     p.add_argument("--sequences-per-scene", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rows", default=",".join(ROWS))
     p.add_argument("--tokenizer-steps", type=int, default=1000)
     p.add_argument("--planner-steps", type=int, default=600)
     p.add_argument("--refiner-steps", type=int, default=600)
-    p.add_argument("--evaluator-steps", type=int, default=1500)
+    p.add_argument("--evaluator-steps", type=int, default=0, help="0: the evaluator config's")
     p.add_argument("--samples", type=int, default=0, help="eval: test annotations (0 = all)")
-    p.add_argument("--only", default=",".join(STEPS), help=f"comma-separated steps of {STEPS}")
+    p.add_argument("--skip-eval", action="store_true")
+    p.add_argument("--results", type=Path, default=HERE / "results", help="where the eval JSONs are copied")
     args = p.parse_args(argv)
-    only = set(args.only.split(","))
     out = args.out.resolve()
     world = out / "world"
     out.mkdir(parents=True, exist_ok=True)
+    rows = [(r, load_config(str(HERE / f"{r}.py"))) for r in args.rows.split(",")]
 
-    if "world" in only and not (world / "dataset.json").exists():
+    if not (world / "dataset.json").exists():
         scemos("data", "synth", "--out", world, "--scenes", args.scenes, "--sequences-per-scene",
                args.sequences_per_scene, "--seed", args.seed)  # fmt: skip
-    from scemos_jax.features.encoders import make_image_encoder
-
-    builtin_id = make_image_encoder(None).id
-    if "prepare" in only:
-        scemos("data", "prepare", world)
+    scemos("data", "prepare", world)
     d = f"--config.data.path={world}"
-    feats = f"--config.features.image_encoder={builtin_id}"
-    if "ours" in only:
-        train("tokenizer", f"{EXP}/tokenizer/ours.py:cpu", out / "ours/tokenizer", args.tokenizer_steps, d)
-        train("planner", f"{EXP}/planner/default.py:demo", out / "ours/planner", args.planner_steps, feats)
-        train("refiner", f"{EXP}/refiner/default.py:demo", out / "ours/refiner", args.refiner_steps)
-    if "a5" in only:
-        train("tokenizer", f"{EXP}/tokenizer/a1_no_scene.py:cpu", out / "a5/tokenizer", args.tokenizer_steps, d)
-        train("planner", f"{EXP}/planner/default.py:demo", out / "a5/planner", args.planner_steps, feats)
-        if not (out / "a5/refiner").exists():
-            shutil.copytree(out / "ours/refiner", out / "a5/refiner")
-    if "a6" in only:
-        scemos("data", "prepare", world, "--image-encoder", "efficientnet-lite0")
-        (out / "a6").mkdir(exist_ok=True)
-        if not (out / "a6/tokenizer").exists():
-            os.symlink("../ours/tokenizer", out / "a6/tokenizer")
-        a6_id = make_image_encoder("efficientnet-lite0").id
-        train("planner", f"{EXP}/planner/default.py:demo", out / "a6/planner", args.planner_steps,
-              f"--config.features.image_encoder={a6_id}")  # fmt: skip
-        if not (out / "a6/refiner").exists():
-            shutil.copytree(out / "ours/refiner", out / "a6/refiner")
-    if "evaluator" in only:
-        train("evaluator", f"{EXP}/evaluator/default.py:cpu", out / "evaluator", args.evaluator_steps, d)
-        if not (out / "evaluator/eval_test.json").exists():
-            scemos("eval", "evaluator", "--workdir", out / "evaluator", "--split", "test")
-    if "eval" in only:
-        samples = ["--samples", str(args.samples)] if args.samples else []
-        rows = [("ours", "ours", ()), ("a5", "a5", ()), ("a6", "a6", ()), ("a7", "ours", ("--no-refine",))]
-        for protocol in ("gt", "random"):
-            for name, run, extra in rows:
-                dest = out / "eval" / f"{name}-{protocol}.json"
-                if dest.exists() or not (out / run / "planner").exists():
-                    continue
-                scemos("eval", "generation", "--run", out / run, "--evaluator", out / "evaluator", "--heading",
-                       protocol, "--seed", args.seed, "--name", name, *samples, *extra, "--out", dest)  # fmt: skip
-    log("done")
+    for _, row in sorted(rows, key=lambda r: bool(r[1].shares)):  # rows that share stages after the others
+        if row.tokenizer:
+            train("tokenizer", row.tokenizer, out / row.folder / "tokenizer", args.tokenizer_steps, d)
+        elif "tokenizer" in row.shares:
+            share(out, row, "tokenizer", link=True)
+        encoder = make_image_encoder(row.image_encoder or None)
+        if row.image_encoder:
+            scemos("data", "prepare", world, "--image-encoder", row.image_encoder)
+        if "planner" not in row.shares:
+            train("planner", row.planner, out / row.folder / "planner", args.planner_steps,
+                  f"--config.features.image_encoder={encoder.id}", "--config.features.view=corner")  # fmt: skip
+        if row.refiner:
+            train("refiner", row.refiner, out / row.folder / "refiner", args.refiner_steps)
+        elif "refiner" in row.shares:
+            share(out, row, "refiner", link=False)
+    train("evaluator", "experiments/evaluator/default.py:cpu", out / "evaluator", args.evaluator_steps, d)
+    if not (out / "evaluator" / "eval_test.json").exists():
+        scemos("eval", "evaluator", "--workdir", out / "evaluator", "--split", "test")
+    if args.skip_eval:
+        return 0
+    args.results.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(out / "evaluator" / "eval_test.json", args.results / "evaluator-test.json")
+    tok = out / "ours" / "tokenizer"  # Table 2's A7 row: the reconstruction with and without the refiner
+    for suffix, extra in (("", ()), ("_refined", ("--refiner", out / "ours" / "refiner"))):
+        if not (tok / f"eval_test{suffix}.json").exists():
+            scemos("eval", "tokenizer", "--workdir", tok, "--split", "test", *extra, "--no-progress")
+        shutil.copyfile(
+            tok / f"eval_test{suffix}.json", args.results / f"tokenizer-ours-test{suffix.replace('_', '-')}.json"
+        )
+    samples = ["--samples", str(args.samples)] if args.samples else []
+    for protocol in ("gt", "random"):
+        for key, row in rows:
+            dest = out / "eval" / f"{key}-{protocol}.json"
+            if not dest.exists():
+                scemos("eval", "generation", "--run", out / row.folder, "--evaluator", out / "evaluator", "--heading",
+                       protocol, "--seed", args.seed, "--name", row.name, *samples,
+                       *([] if row.refine else ["--no-refine"]), "--out", dest, "--no-progress")  # fmt: skip
+            shutil.copyfile(dest, args.results / dest.name)
+    log(f"done; tables: python experiments/generation/make_tables.py --results {args.results}")
     return 0
 
 

@@ -59,7 +59,8 @@ def get_config(arg=None):
     c.name = "planner"
     c.tokenizer_workdir = ""  # "": RUN/tokenizer beside the planner's workdir RUN/planner
     c.tokenizer_step = 0  # 0: its latest checkpoint when the run starts
-    c.features = ConfigDict({"text_encoder": "", "image_encoder": ""})  # "": the dataset's one prepared cache
+    # "": the dataset's one prepared cache; view "corner" (the paper's) or "ego" (scemos data prepare --view)
+    c.features = ConfigDict({"text_encoder": "", "image_encoder": "", "view": ""})
     c.model = ConfigDict(model)
     c.optim = ConfigDict(optim)
     c.train.update(size["train"])

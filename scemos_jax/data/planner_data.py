@@ -70,7 +70,7 @@ def window_views(ds, views, windows: np.ndarray, starts: np.ndarray) -> tuple[np
     The view is the one of the cell under the window's first-frame root (``ViewCache.view_of`` at (x0, z0));
     the pose channels are :func:`pose_channels` of the start pose against that view's render point and camera."""
     scene_ids = [ds.sequences[int(si)].scene for si in np.asarray(windows)[:, 0]]
-    rows = views.view_of(scene_ids, starts[:, :2])
+    rows = views.view_of(scene_ids, starts[:, :2], starts[:, 2])
     view_xz = np.asarray([[views.views[int(r)]["x"], views.views[int(r)]["z"]] for r in rows], np.float64)
     view_xz = view_xz.reshape(-1, 2)
     return rows, pose_channels(starts, view_xz, views.camera_yaw(rows))

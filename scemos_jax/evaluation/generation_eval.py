@@ -213,7 +213,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
     timings = {}
     for k, s in enumerate(tqdm(todo, desc=f"generate {split} ({heading} headings)", disable=not progress)):
         result, _ = gen.generate(s.scene, ds.texts[s.text], start=s.pose, segments=s.segments, seed=seed + k,
-                                 guidance=guidance, refine=refine)  # fmt: skip
+                                 guidance=guidance, refine=refine, allow_inside=True)  # fmt: skip
         gen_pos.append(np.asarray(result.positions, np.float64))
         p, r, c, m = pad_motion(result.positions, result.rotations, result.contacts, ev.max_frames)
         f = motion_features(p, r, c, m)

@@ -45,11 +45,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from scemos_jax import io, motion
-from scemos_jax.config import ConfigError, load_config_json
+from scemos_jax.config import ConfigError
 from scemos_jax.evaluation import metrics
 from scemos_jax.models.tokenizer import denormalize
 from scemos_jax.training.checkpoint import Checkpointer, abstract_like
 from scemos_jax.training.loop import CHECKPOINT_DIR, CONFIG_FILE
+from scemos_jax.training.restore import saved_config
 from scemos_jax.training.tokenizer_run import make_stage, scene_rasters
 
 BATCH_KEYS = ("features", "start", "scene", "mask")
@@ -61,15 +62,20 @@ MARKDOWN_HEADER = (
 )
 
 
-def eval_path(workdir: str | Path, split: str) -> Path:
-    return Path(workdir) / f"eval_{split}.json"
+def eval_path(workdir: str | Path, split: str, refined: bool = False) -> Path:
+    return Path(workdir) / f"eval_{split}{'_refined' if refined else ''}.json"
 
 
-def _eval_fn(stage):
-    """Jitted (state, batch, context) -> world positions of reconstruction and ground truth, contacts, codes."""
+def _eval_fn(stage, refine=None):
+    """Jitted (state, batch, context[, refiner params]) -> world positions of reconstruction and ground truth,
+    contacts, codes. ``refine(params, normalised features) -> features`` replaces the reconstruction's root."""
 
-    def fn(state, batch, context):
+    def fn(state, batch, context, refiner_params=None):
         out = stage.eval_step(state, batch, context)
+        if refine is not None:
+            mean, std = context["norm_mean"][None, None], context["norm_std"][None, None]
+            refined = refine(refiner_params, (out["features_raw"] - mean) / std)
+            out = dict(out, features_raw=refined * std + mean)
         gt_raw = denormalize(batch["features"], context["norm_mean"], context["norm_std"])
         return {
             "pred": motion.decode_world_positions(out["features_raw"], batch["start"]),  # [B, N, J, 3]
@@ -143,11 +149,14 @@ def evaluate_tokenizer(
     step: int | None = None,
     progress: bool = True,
     write: bool = True,
+    refiner: str | Path | None = None,
 ) -> dict:
     """Scores the tokenizer of a run on every window of ``split`` (module docstring) and returns the record.
 
     ``batch_size`` defaults to ``config.eval.batch_size``; ``step`` to the latest checkpoint. With ``write`` the
-    record is also written to ``workdir/eval_<split>.json`` (atomically).
+    record is also written to ``workdir/eval_<split>.json`` (atomically). ``refiner``: a ``scemos train refiner``
+    workdir whose root trajectory replaces the reconstruction's (the paper's Table 2 row A7 is the reconstruction
+    *without* it); the record then goes to ``eval_<split>_refined.json``.
     """
     from scemos_jax.data.format import load_dataset
     from scemos_jax.data.windows import WindowLoader
@@ -157,7 +166,7 @@ def evaluate_tokenizer(
     cfg_path = workdir / CONFIG_FILE
     if not cfg_path.exists():
         raise ConfigError(f"{cfg_path}: not found; is {workdir} the workdir of a `scemos train tokenizer` run?")
-    config = load_config_json(cfg_path)
+    config = saved_config(workdir, "tokenizer")
     ev = config.get("eval") or {}
     bs = int(batch_size or ev.get("batch_size", 64))
     tol = float(ev.get("contact_tol", 0.05))
@@ -188,7 +197,13 @@ def evaluate_tokenizer(
             f"{stage.encoder_ids} (another dataset or changed scenes?)"
         )
     context = jax.device_put(context, device)
-    fn = _eval_fn(stage)
+    refiner_params = None
+    if refiner is not None:
+        from scemos_jax.training.refiner_run import load_refiner
+
+        ref_stage, ref_state, _, _, _ = load_refiner(refiner, dataset=ds)  # refuses other feature statistics
+        refiner_params = ref_state.params
+    fn = _eval_fn(stage, None if refiner is None else ref_stage.refine)
 
     names = ("mpjpe_mm", "mpjve_mm", "contact", "contact_label_acc", "penetration_mean_mm", "mpjpe_local_mm",
              "root_error_mm", "root_height_error_mm", "gt_contact", "gt_penetration_mean_mm")  # fmt: skip
@@ -198,7 +213,7 @@ def evaluate_tokenizer(
     groups = {} if interaction is None else {g: {k: _Mean() for k in GROUP_METRICS} for g in GROUPS}
     codes = []
     for batch in tqdm(loader, total=len(loader), desc=f"eval {split}", disable=not progress, unit="batch"):
-        out = jax.device_get(fn(state, {k: batch[k] for k in BATCH_KEYS}, context))
+        out = jax.device_get(fn(state, {k: batch[k] for k in BATCH_KEYS}, context, refiner_params))
         mask, scene = batch["mask"], batch["scene"]
         n = int(mask.sum())
         pred, gt = out["pred"], out["gt"]
@@ -229,6 +244,7 @@ def evaluate_tokenizer(
         "name": str(config.get("name", "")) or Path(workdir).name,
         "variant": str(config.get("variant", "")),
         "workdir": str(workdir),
+        "refiner": None if refiner is None else str(refiner),
         "dataset": str(ds.root),
         "split": split,
         "step": int(meta["step"]),
@@ -267,7 +283,7 @@ def evaluate_tokenizer(
         "seconds": time.perf_counter() - t0,
     }
     if write:
-        io.write_json(eval_path(workdir, split), record)
+        io.write_json(eval_path(workdir, split, refiner is not None), record)
     return record
 
 
@@ -282,9 +298,9 @@ def markdown_row(record: dict) -> str:
 
 
 def eval_tokenizer_main(workdir: str | Path, split: str = "test", *, batch_size: int | None = None,
-                        progress: bool = True) -> str:  # fmt: skip
+                        progress: bool = True, refiner: str | Path | None = None) -> str:  # fmt: skip
     """What ``scemos eval tokenizer`` runs: evaluates, writes the JSON, prints and returns the markdown row."""
-    record = evaluate_tokenizer(workdir, split, batch_size=batch_size, progress=progress)
+    record = evaluate_tokenizer(workdir, split, batch_size=batch_size, progress=progress, refiner=refiner)
     row = markdown_row(record)
     gt = record["ground_truth"]
     print(f"{record['name']} on {split} ({record['num_windows']} windows, step {record['step']}):")
@@ -292,6 +308,6 @@ def eval_tokenizer_main(workdir: str | Path, split: str = "test", *, batch_size:
     print(row)
     print(
         f"ground truth: contact {gt['contact']:.3f}, penetration {gt['penetration_mean_mm']:.2f} / "
-        f"{gt['penetration_max_mm']:.1f} mm; wrote {eval_path(workdir, split)}"
+        f"{gt['penetration_max_mm']:.1f} mm; wrote {eval_path(workdir, split, refiner is not None)}"
     )
     return row

@@ -16,7 +16,10 @@ Which views are rendered (the rule that bounds their count): the floor is divide
 ``view_cell`` metres (default 0.5 m); a view is rendered for every (scene, cell) that the pelvis of any frame of
 the dataset visits, with the character marker at the cell centre. A scene therefore has at most its floor area
 / view_cell^2 views (about 100-250 for the built-in rooms), whatever the number of sequences. A window uses
-the view of the cell under its first frame (``view_of``).
+the view of the cell under its first frame (``view_of``). With the ego view (render option ``view="ego"``,
+scemos_jax/scene/bev.py), whose image turns with the body, a view is rendered per visited (scene, cell,
+heading bin) -- ``HEADING_BINS`` bins of 45 degrees, the camera turned to the bin's centre -- and a window uses
+the one of its first frame's cell and heading.
 
 ``key`` is a hash of everything that determines the content (encoder ids and settings, render settings, the
 cell size), so features of different encoders or renders never mix: a different encoder writes a different
@@ -39,6 +42,18 @@ from scemos_jax.io import write_json, write_npy, write_npz
 
 VIEW_CELL = 0.5
 CHUNK = 32  # views per resumable chunk
+HEADING_BINS = 8  # ego views: one per 45 degrees of heading
+
+
+def heading_bin(heading) -> np.ndarray:
+    """Bin [..] int64 of headings (radians): bin b covers [-pi + b * 2pi / HEADING_BINS, ... + 2pi / HEADING_BINS)."""
+    width = 2 * np.pi / HEADING_BINS
+    return np.floor((np.asarray(heading, np.float64) + np.pi) / width).astype(np.int64) % HEADING_BINS
+
+
+def bin_heading(b) -> np.ndarray:
+    """The centre heading (radians) of heading bins."""
+    return -np.pi + (np.asarray(b, np.float64) + 0.5) * 2 * np.pi / HEADING_BINS
 
 
 class CacheError(ValueError):
@@ -122,45 +137,64 @@ class ViewCache:
     """Image features of the dataset's views, and the lookup from window start to view."""
 
     key: dict
-    views: list[dict]  # scene, ix, iz, x, z, camera {origin, target}
+    views: list[dict]  # scene, ix, iz, [hb,] x, z, yaw, camera {origin, target}
     features: np.ndarray  # [V, 49, C] float32
     cell: float
-    index: dict  # (scene id, ix, iz) -> view row
+    index: dict  # (scene id, ix, iz) -> view row; ego views: (scene id, ix, iz, heading bin)
 
     @property
     def feature_dim(self) -> int:
         return int(self.features.shape[-1])
 
-    def view_of(self, scene_ids, xz) -> np.ndarray:
-        """View rows [B] for scenes (ids) [B] at world points [B, 2]; CacheError for a cell without a view."""
+    @property
+    def ego(self) -> bool:
+        return (self.key.get("render_opts") or {}).get("view", "corner") == "ego"
+
+    def view_of(self, scene_ids, xz, headings=None) -> np.ndarray:
+        """View rows [B] for scenes (ids) [B] at world points [B, 2] (and, for ego views, headings [B]);
+        CacheError for a cell without a view."""
         cells = np.floor(np.asarray(xz, np.float64) / self.cell).astype(np.int64)
+        if self.ego and headings is None:
+            raise ValueError("ego views are looked up by position and heading: pass headings")
+        bins = heading_bin(headings) if self.ego else np.zeros(len(cells), np.int64)
         out = np.empty(len(cells), np.int64)
-        for n, (sid, (ix, iz)) in enumerate(zip(scene_ids, cells)):
+        for n, (sid, (ix, iz), hb) in enumerate(zip(scene_ids, cells, bins)):
+            key = (sid, int(ix), int(iz), int(hb)) if self.ego else (sid, int(ix), int(iz))
             try:
-                out[n] = self.index[(sid, int(ix), int(iz))]
+                out[n] = self.index[key]
             except KeyError:
-                raise CacheError(
-                    f"no BEV view for scene {sid!r} at cell ({ix}, {iz}); re-run `scemos data prepare`"
-                ) from None
+                msg = f"no BEV view for scene {sid!r} at cell {key[1:]}; re-run `scemos data prepare`"
+                raise CacheError(msg) from None
         return out
 
     def camera_yaw(self, rows) -> np.ndarray:
-        """Yaw [B] (radians about +y, DESIGN.md heading convention) of each view's camera forward axis."""
+        """Yaw [B] (radians about +y, DESIGN.md heading convention) of each view's camera: its forward axis, or
+        for an ego view the body heading it is turned to."""
         yaw = np.empty(len(rows))
         for n, r in enumerate(np.asarray(rows)):
-            cam = self.views[int(r)]["camera"]
-            d = np.asarray(cam["target"]) - np.asarray(cam["origin"])
-            yaw[n] = np.arctan2(d[0], d[2])
+            v = self.views[int(r)]
+            if "yaw" in v:
+                yaw[n] = v["yaw"]
+            else:  # caches written before the yaw was recorded: corner cameras
+                d = np.asarray(v["camera"]["target"]) - np.asarray(v["camera"]["origin"])
+                yaw[n] = np.arctan2(d[0], d[2])
         return yaw
 
 
-def visited_cells(ds: Dataset, cell: float = VIEW_CELL) -> list[tuple[str, int, int]]:
-    """Every (scene, ix, iz) the pelvis of any frame occupies, sorted (the views to render)."""
+def visited_cells(ds: Dataset, cell: float = VIEW_CELL, ego: bool = False) -> list[tuple]:
+    """Every (scene, ix, iz) the pelvis of any frame occupies -- with ``ego``, every (scene, ix, iz, heading
+    bin) -- sorted (the views to render)."""
+    from scemos_jax.motion import heading_of_rot6d
+    from scemos_jax.rotations import quat_to_rot6d
+
     out = set()
     for s in ds.sequences:
         root = np.asarray(ds.translation[s.offset : s.offset + s.length])[:, [0, 2]]
-        cells = np.unique(np.floor(root / cell).astype(np.int64), axis=0)
-        out.update((s.scene, int(ix), int(iz)) for ix, iz in cells)
+        keys = np.floor(root / cell).astype(np.int64)
+        if ego:
+            q = np.asarray(ds.rotations[s.offset : s.offset + s.length, 0])
+            keys = np.concatenate([keys, heading_bin(heading_of_rot6d(quat_to_rot6d(q)))[:, None]], axis=1)
+        out.update((s.scene, *map(int, k)) for k in np.unique(keys, axis=0))
     return sorted(out)
 
 
@@ -181,7 +215,8 @@ def prepare_views(
     key = {"encoder": encoder.id, "render": render_id, "cell": cell, "render_opts": render_opts}
     if (folder / "key.json").exists():
         return load_view_cache(ds, encoder.id, render_id, cell)
-    cells = visited_cells(ds, cell)
+    ego = render_opts.get("view", "corner") == "ego"
+    cells = visited_cells(ds, cell, ego)
     chunks = folder / "chunks"
     meshes: dict[str, object] = {}
     bar = tqdm(total=len(cells), desc="BEV views", unit="view", disable=not progress)
@@ -191,20 +226,15 @@ def prepare_views(
             bar.update(min(CHUNK, len(cells) - c0))
             continue
         images, cams = [], []
-        for sid, ix, iz in cells[c0 : c0 + CHUNK]:
+        for sid, ix, iz, *hb in cells[c0 : c0 + CHUNK]:
             if sid not in meshes:
                 meshes = {sid: load_scene_mesh(ds.scene_mesh_path(sid))}  # one scene at a time (cells are sorted)
             mesh, meta = meshes[sid], ds.scene_meta(sid)
             at = ((ix + 0.5) * cell, (iz + 0.5) * cell)
-            cam = bev.choose_camera(
-                mesh,
-                meta,
-                at,
-                **{k: render_opts[k] for k in ("height", "inset", "fov", "resolution") if k in render_opts},
-            )
+            cam = bev.view_camera(mesh, meta, at, float(bin_heading(hb[0])) if hb else None, **render_opts)
             img = bev.render_bev(mesh, meta, at, camera=cam, **render_opts)
             images.append(img)
-            cams.append(np.concatenate([cam.origin, cam.target]))
+            cams.append(np.concatenate([cam.origin, cam.target, [bev.camera_yaw(cam)]]))
             if not (folder / "images" / f"{sid}.png").exists():
                 _save_png(folder / "images" / f"{sid}.png", img)
             bar.update(1)
@@ -217,11 +247,12 @@ def prepare_views(
             feats.append(z["features"])
             cams.append(z["cameras"])
     features = np.concatenate(feats) if feats else np.zeros((0, 49, encoder.feature_dim), np.float32)
-    cameras = np.concatenate(cams) if cams else np.zeros((0, 6))
+    cameras = np.concatenate(cams) if cams else np.zeros((0, 7))
     views = [
-        {"scene": sid, "ix": ix, "iz": iz, "x": (ix + 0.5) * cell, "z": (iz + 0.5) * cell,
-         "camera": {"origin": cameras[n, :3].tolist(), "target": cameras[n, 3:].tolist()}}
-        for n, (sid, ix, iz) in enumerate(cells)
+        {"scene": c[0], "ix": c[1], "iz": c[2], **({"hb": c[3]} if ego else {}), "x": (c[1] + 0.5) * cell,
+         "z": (c[2] + 0.5) * cell, "yaw": float(cameras[n, 6]),
+         "camera": {"origin": cameras[n, :3].tolist(), "target": cameras[n, 3:6].tolist()}}
+        for n, c in enumerate(cells)
     ]  # fmt: skip
     write_npy(folder / "features.npy", features)
     write_json(folder / "views.json", views)
@@ -233,7 +264,7 @@ def prepare_views(
 
 
 def _view_cache(key, views, features, cell) -> ViewCache:
-    index = {(v["scene"], v["ix"], v["iz"]): n for n, v in enumerate(views)}
+    index = {(v["scene"], v["ix"], v["iz"], *([v["hb"]] if "hb" in v else [])): n for n, v in enumerate(views)}
     return ViewCache(key, views, features, cell, index)
 
 
@@ -252,18 +283,22 @@ def load_view_cache(ds: Dataset, encoder_id: str, render_id: str, cell: float = 
     return _view_cache(key, views, features, float(key["cell"]))
 
 
-def find_view_cache(ds: Dataset, encoder_id: str | None = None) -> ViewCache:
-    """The one complete view cache of ``ds`` (optionally for ``encoder_id``); CacheError if none or several."""
+def find_view_cache(ds: Dataset, encoder_id: str | None = None, view: str | None = None) -> ViewCache:
+    """The one complete view cache of ``ds`` (optionally for ``encoder_id`` and the BEV ``view``, "corner" or
+    "ego"); CacheError if none or several."""
     base = ds.root / "cache" / "views"
     found = []
     for p in sorted(base.glob("*/key.json")) if base.exists() else []:
         k = json.loads(p.read_text())
-        if encoder_id is None or k["encoder"] == encoder_id:
+        if (encoder_id is None or k["encoder"] == encoder_id) and (
+            view is None or (k.get("render_opts") or {}).get("view", "corner") == view
+        ):
             found.append(k)
     if len(found) != 1:
+        what = "".join(f" {w}" for w in (encoder_id and f"for {encoder_id!r}", view and f"with the {view} view") if w)
         raise CacheError(
-            f"{base}: expected one prepared view cache{'' if encoder_id is None else f' for {encoder_id!r}'}, "
-            f"found {len(found)}; run `scemos data prepare {ds.root}` (or name the encoder)"
+            f"{base}: expected one prepared view cache{what}, found {len(found)}; run `scemos data prepare "
+            f"{ds.root}` (or name the encoder and the view: features.image_encoder, features.view)"
         )
     k = found[0]
     return load_view_cache(ds, k["encoder"], k["render"], k["cell"])

@@ -1,6 +1,10 @@
 """Bird's-eye-view (BEV) RGB renders of a scene with Mitsuba 3, the planner's image cue.
 
-As in the paper, the camera sits at an elevated corner of the room and looks at the character. Of the four
+Two views (``view``): ``"corner"`` (the default, the paper's): the camera sits at an elevated corner of the room
+and looks at the character; ``"ego"``: the camera looks straight down at the character from ``EGO_HEIGHT``
+with the image turned with the body, its forward (heading) pointing to the top of the image and its right to
+the image's right, so that "ahead and to my left" is the same place in every image, as it is in the planner's
+canonical token frame (:func:`ego_camera`). For the corner view: Of the four
 corners of the walkable rectangle (metadata ``floor_min``/``floor_max``, inset from the walls; a user mesh
 without metadata uses its x/z bounds), the one that sees most of a standing body at the character's position is
 chosen: rays are cast with trimesh from each corner to points on a vertical segment at (x, z), heights
@@ -46,6 +50,9 @@ FOV = 60.0  # degrees, horizontal (square images: also vertical)
 HEIGHT = 2.8  # camera height, metres
 INSET = 0.3  # camera distance from the walls along x and z, metres
 SPP = 16
+VIEWS = ("corner", "ego")
+EGO_HEIGHT = 6.0  # metres above the floor: the view covers +-5 m around the body at EGO_FOV
+EGO_FOV = 80.0  # degrees
 BODY_HEIGHTS = tuple(np.linspace(0.2, 1.6, 8).round(3))  # visibility probes on a standing body, metres
 
 FLOOR_COLOR = (0.62, 0.60, 0.56)
@@ -227,6 +234,40 @@ def choose_camera(
     return BevCamera(tuple(origin.tolist()), tuple(target.tolist()), tuple(up.tolist()), float(fov), int(resolution))
 
 
+def ego_camera(at_xz, heading: float, *, height: float = EGO_HEIGHT, fov: float = EGO_FOV,
+               resolution: int = RESOLUTION) -> BevCamera:  # fmt: skip
+    """A camera straight above the character at ``at_xz`` looking down, image up = the body's forward axis
+    (heading = yaw about +y of local +Z) and image right = the body's right (local -X)."""
+    x, z = (float(v) for v in np.asarray(at_xz, np.float64).reshape(2))
+    up = (float(np.sin(heading)), 0.0, float(np.cos(heading)))
+    return BevCamera((x, float(height), z), (x, 0.0, z), up, float(fov), int(resolution))
+
+
+def view_camera(
+    mesh, meta, at_xz, heading: float | None = None, *, view: str = "corner", height: float | None = None,
+    inset: float = INSET, fov: float | None = None, resolution: int = RESOLUTION, **_,
+) -> BevCamera:  # fmt: skip
+    """The camera of ``view`` for a character at ``at_xz`` (the ego view needs its ``heading``); other keyword
+    arguments (render options) are ignored, so a whole render-options dict can be passed."""
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+    if view == "ego":
+        if heading is None:
+            raise ValueError("the ego view needs the character's heading")
+        return ego_camera(at_xz, heading, height=height or EGO_HEIGHT, fov=fov or EGO_FOV, resolution=resolution)
+    return choose_camera(mesh, meta, at_xz, height=height or HEIGHT, inset=inset, fov=fov or FOV,
+                         resolution=resolution)  # fmt: skip
+
+
+def camera_yaw(camera: BevCamera) -> float:
+    """Yaw (radians about +y) of the camera's horizontal forward axis; for a camera looking straight down, of the
+    image's up direction (for an ego camera: the body's heading)."""
+    d = np.asarray(camera.target, np.float64) - np.asarray(camera.origin, np.float64)
+    if np.hypot(d[0], d[2]) < 1e-6 * np.linalg.norm(d):
+        d = np.asarray(camera.up, np.float64)
+    return float(np.arctan2(d[0], d[2]))
+
+
 # ------------------------------------------------------------------------------------------------ colours
 
 
@@ -305,8 +346,8 @@ def render_bev(
     at_xz,
     *,
     resolution: int = RESOLUTION,
-    fov: float = FOV,
-    height: float = HEIGHT,
+    fov: float | None = None,
+    height: float | None = None,
     spp: int = SPP,
     seed: int = 0,
     marker: bool = True,
@@ -315,22 +356,26 @@ def render_bev(
     marker_radius: float = MARKER_RADIUS,
     marker_color=MARKER_COLOR,
     variant: str | None = None,
+    view: str = "corner",
+    heading: float | None = None,
 ) -> np.ndarray:
     """Renders the BEV image of ``mesh`` for a character at world ``at_xz`` (x, z) -> uint8 ``[H, W, 3]`` sRGB.
 
     resolution  image width = height, pixels
-    fov         horizontal field of view, degrees
-    height      camera height above the floor, metres (ignored when ``camera`` is given)
+    fov         horizontal field of view, degrees (default FOV, EGO_FOV for the ego view)
+    height      camera height above the floor, metres (default HEIGHT / EGO_HEIGHT; ignored with ``camera``)
     spp, seed   samples per pixel and sampler seed (same inputs and seed -> identical pixels)
     marker      draw the character-position marker (a magenta cylinder on the surface under ``at_xz``)
-    camera      a :class:`BevCamera` to use instead of :func:`choose_camera`'s choice
+    camera      a :class:`BevCamera` to use instead of :func:`view_camera`'s choice
     variant     Mitsuba variant; default :func:`select_variant`
+    view        "corner" or "ego" (module docstring); ``heading`` (radians) is the character's, for "ego"
     """
     if resolution < 8 or spp < 1:
         raise ValueError(f"resolution must be >= 8 and spp >= 1, got {resolution}, {spp}")
     at = np.asarray(at_xz, np.float64).reshape(2)
     if camera is None:
-        camera = choose_camera(mesh, meta, at, height=height, inset=inset, fov=fov, resolution=resolution)
+        camera = view_camera(mesh, meta, at, heading, view=view, height=height, inset=inset, fov=fov,
+                             resolution=resolution)  # fmt: skip
     mi = _mitsuba(variant)
     colors = face_colors(mesh, meta)
     faces = np.asarray(mesh.faces)
@@ -383,14 +428,19 @@ def render_bev(
 
 
 def bev_settings_id(
-    *, resolution: int = RESOLUTION, fov: float = FOV, height: float = HEIGHT, spp: int = SPP, seed: int = 0,
-    marker: bool = True, inset: float = INSET, variant: str | None = None,
+    *, resolution: int = RESOLUTION, fov: float | None = None, height: float | None = None, spp: int = SPP,
+    seed: int = 0, marker: bool = True, inset: float = INSET, variant: str | None = None, view: str = "corner",
 ) -> str:  # fmt: skip
     """A string naming everything that determines a BEV image besides the scene and position (for caches)."""
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
     variant = variant or select_variant()
+    ego = view == "ego"
+    fov = fov or (EGO_FOV if ego else FOV)
+    height = height or (EGO_HEIGHT if ego else HEIGHT)
     return (
         f"bev-v{BEV_VERSION}-{variant}-r{resolution}-fov{fov:g}-h{height:g}-in{inset:g}-spp{spp}-s{seed}"
-        f"-m{int(bool(marker))}"
+        f"-m{int(bool(marker))}" + ("-ego" if ego else "")
     )
 
 

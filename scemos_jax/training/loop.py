@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import signal
 import sys
 import threading
@@ -54,6 +55,8 @@ from scemos_jax.training.sharding import batch_sharding, make_mesh, replicate, r
 from scemos_jax.training.state import Stage, TrainState
 
 CONFIG_FILE = "config.json"
+PATHS_FILE = "paths.json"  # the config's folder paths relative to the workdir: a moved run still finds them
+PATH_KEYS = ("data.path", "tokenizer_workdir")
 CHECKPOINT_DIR = "checkpoints"
 LOG_DIR = "logs"
 # Config keys that may change when a run is resumed: they set how long it runs and how often it logs,
@@ -62,6 +65,33 @@ RESUMABLE_KEYS = ("train.steps", "train.log_every", "train.ckpt_every", "train.e
 
 EvalFn = Callable[[TrainState], Mapping[str, float]]
 Callback = Callable[[int, TrainState], None]
+
+
+def write_paths(workdir: Path, config) -> None:
+    """``PATHS_FILE``: the existing folders the config names (``PATH_KEYS``), relative to ``workdir``, so that
+    :func:`relocate_paths` finds them from another working directory or after the run folder (with what it
+    refers to) was moved."""
+    flat = flatten(config_to_dict(config))
+    rel = {}
+    for key in PATH_KEYS:
+        value = flat.get(key)
+        if value and Path(value).exists():
+            rel[key] = os.path.relpath(Path(value).resolve(), Path(workdir).resolve())
+    io.write_json(Path(workdir) / PATHS_FILE, rel)
+
+
+def relocate_paths(workdir: Path, config) -> None:
+    """Rewrites (in place) the config's ``PATH_KEYS`` that do not exist as written (a relative path from
+    another working directory, or a moved run) to the ones ``PATHS_FILE`` records relative to ``workdir``."""
+    rec = Path(workdir) / PATHS_FILE
+    if not rec.exists():
+        return
+    rel = json.loads(rec.read_text())
+    for key, value in rel.items():
+        group, _, name = key.rpartition(".")
+        node = config[group] if group else config
+        if name in node and node[name] and not Path(node[name]).exists() and (Path(workdir) / value).exists():
+            node[name] = str((Path(workdir) / value).resolve())
 
 
 class NonFiniteError(FloatingPointError):
@@ -289,6 +319,7 @@ class Trainer:
                     )
         if self.config is not None:
             io.write_bytes(cfg_path, config_to_json(self.config).encode())
+            write_paths(self.workdir, self.config)
         return meta
 
     def _meta(self, step: int) -> dict:

@@ -14,6 +14,7 @@ Config fields read here (besides :func:`scemos_jax.config.base_config`'s ``train
     features.text_encoder / features.image_encoder
                          ids of the cached text / image features to use; "" = the one prepared cache of the
                          dataset (``scemos data prepare``); a run records the ids and refuses others on resume
+    features.view        the BEV view of the image features, "corner" or "ego" ("" = the one prepared)
     model.*              the fields of :class:`~scemos_jax.models.planner.PlannerConfig` except the ones the
                          caches and the tokenizer fix: codebook_size and max_tokens (the tokenizer's K and
                          tokens per window), text_dim (text cache), image_dim = view feature dim +
@@ -222,7 +223,7 @@ def planner_caches(config: ConfigDict, ds) -> tuple[TextCache, ViewCache]:
     feats = config.get("features") or {}
     text_id, image_id = feats.get("text_encoder", "") or None, feats.get("image_encoder", "") or None
     try:
-        return find_text_cache(ds, text_id), find_view_cache(ds, image_id)
+        return find_text_cache(ds, text_id), find_view_cache(ds, image_id, feats.get("view", "") or None)
     except CacheError as e:
         raise CacheError(f"planner features: {e}") from None
 

@@ -21,11 +21,16 @@ from scemos_jax.training.loop import CHECKPOINT_DIR, CONFIG_FILE
 
 
 def saved_config(workdir: str | Path, stage_name: str):
-    """The locked config of the run in ``workdir``; ConfigError naming the file when there is none."""
+    """The locked config of the run in ``workdir``; ConfigError naming the file when there is none. Folder
+    paths that do not exist as written are looked up relative to the workdir (loop.relocate_paths)."""
+    from scemos_jax.training.loop import relocate_paths
+
     path = Path(workdir) / CONFIG_FILE
     if not path.exists():
         raise ConfigError(f"{path}: not found; is {workdir} the workdir of a `scemos train {stage_name}` run?")
-    return load_config_json(path)
+    config = load_config_json(path)
+    relocate_paths(Path(workdir), config)
+    return config
 
 
 def checkpoint_steps(workdir: str | Path) -> list[int]:

@@ -1,0 +1,100 @@
+"""Regenerates the Table 1 / Table A.2 markdown tables from the committed eval JSONs (never typed by hand).
+
+    python experiments/generation/make_tables.py [--results experiments/generation/results] [--check]
+
+Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator) and
+``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]) and rewrites the block between
+``<!-- tables:start -->`` and ``<!-- tables:end -->`` of experiments/generation/README.md. ``--check`` exits 1
+when the README's block is not what the results give.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT))
+ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner")
+START, END = "<!-- tables:start -->", "<!-- tables:end -->"
+
+
+def _load(path: Path):
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def tables(results: Path) -> str:
+    from scemos_jax.evaluation.generation_eval import markdown_header, markdown_row
+
+    out = []
+    ev = _load(results / "evaluator-test.json")
+    if ev:
+        rp = ev["metrics"]["r_precision"]
+        out.append(
+            f"Evaluator (`scemos eval evaluator`, step {ev['step']}) on the real test motions ({ev['num_segments']} "
+            f"annotated segments, {ev['distinct_texts']} distinct texts): R-precision top-1 "
+            f"{rp['top1']['mean']:.3f} ± {rp['top1']['conf95']:.3f}, top-2 {rp['top2']['mean']:.3f}, top-3 "
+            f"{rp['top3']['mean']:.3f} (pools of {rp['pool_size']['mean']:.0f}; chance 1/32), MM-Dist "
+            f"{ev['metrics']['mm_dist']:.3f}, diversity {ev['metrics']['diversity']['mean']:.3f}, FID between two "
+            f"halves of the real test motions {ev['fid_half_split']:.3f}: the ceiling of the rows below."
+        )
+        out.append("")
+    for protocol, title in (("gt", "ground-truth start headings"), ("random", "random start headings")):
+        recs = [(r, _load(results / f"{r}-{protocol}.json")) for r in ROWS]
+        recs = [(r, x) for r, x in recs if x]
+        if not recs:
+            continue
+        first = recs[0][1]
+        out.append(f"**Table 1 + A.2, {title}** ({first['num_samples']} test annotations in unseen rooms, seed "
+                   f"{first['seed']}, guidance {first['guidance']}):")  # fmt: skip
+        out.append("")
+        out.append(markdown_header())
+        out.append(markdown_row("ground truth", protocol, first["ground_truth"]))
+        for _, rec in recs:
+            out.append(markdown_row(rec["name"], protocol, rec["metrics"]))
+        out.append("")
+        steps = ", ".join(f"{rec['name']}: planner step {rec['planner_step']}" for _, rec in recs)
+        out.append(f"Goal at start (standing still scores): {first['metrics']['goal_at_start']:.3f}. {steps}.")
+        out.append("")
+    tok = [(label, _load(results / f"tokenizer-ours-test{suffix}.json"))
+           for label, suffix in (("ours (refined root)", "-refined"), ("A7: no refiner", ""))]  # fmt: skip
+    if all(r for _, r in tok):
+        from scemos_jax.evaluation.tokenizer_eval import MARKDOWN_HEADER
+
+        out.append("**Table 2, A7**: the tokenizer's reconstruction of the test windows with and without the "
+                   "refiner's root trajectory (`scemos eval tokenizer [--refiner]`):")  # fmt: skip
+        out.append("")
+        out.append(MARKDOWN_HEADER)
+        for label, r in tok:
+            m = r["metrics"]
+            out.append(f"| {label} | {m['mpjpe_mm']:.2f} | {m['mpjve_mm']:.2f} | {m['contact']:.3f} | "
+                       f"{m['penetration_mean_mm']:.2f} | {m['penetration_max_mm']:.1f} | {m['codebook_usage']:.3f} | "
+                       f"{r['step']} |")  # fmt: skip
+        out.append("")
+    return "\n".join(out).rstrip() + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--results", type=Path, default=HERE / "results")
+    p.add_argument("--readme", type=Path, default=HERE / "README.md")
+    p.add_argument("--check", action="store_true")
+    args = p.parse_args(argv)
+    text = args.readme.read_text()
+    if START not in text or END not in text:
+        raise SystemExit(f"{args.readme}: no {START} ... {END} block to fill")
+    head, rest = text.split(START, 1)
+    _, tail = rest.split(END, 1)
+    new = f"{head}{START}\n{tables(args.results)}{END}{tail}"
+    if args.check:
+        return 0 if new == text else 1
+    args.readme.write_text(new)
+    print(tables(args.results), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
