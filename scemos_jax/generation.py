@@ -10,7 +10,9 @@ For each 80-frame segment:
    jitted ``lax.fori_loop`` on the device; the decoder's causality guarantees that frames already decoded do
    not change when a later heightmap is added;
 4. refine the root trajectory with the refiner (it predicts the root from the local joint features);
-5. continue the next segment from the last frame's position and heading, with a fresh view.
+5. continue with the next segment, with a fresh view: its window starts where the last ``overlap`` tokens of
+   this one begin and its plan is forced to start with those tokens, so the decoder continues the same body
+   motion across the seam (``overlap=0``: a fresh window from the last frame's position and heading only).
 
 A *run folder* holds the three trained stages as sub-folders ``tokenizer/``, ``planner/`` and ``refiner/``
 (each a training workdir). :class:`Generator` loads them once; :meth:`Generator.generate` is the Python API
@@ -32,6 +34,8 @@ import numpy as np
 from scemos_jax import motion
 from scemos_jax import rotations as R
 from scemos_jax.models.tokenizer import denormalize, sample_scene_cue, token_cue_points
+
+DEFAULT_OVERLAP = 4  # tokens (16 frames) a segment shares with the one before it
 
 
 class GenerationError(ValueError):
@@ -76,13 +80,13 @@ def make_causal_decoder(stage):
 
 
 # The image encoders that ship with the package, by the start of their id: what make_image_encoder takes
-NAMED_IMAGE_ENCODERS = {"builtin-patchstats-v1-": None, "efficientnet-lite0-": "efficientnet-lite0",
+NAMED_IMAGE_ENCODERS = {"builtin-patchstats-v1-": "builtin-patchstats", "efficientnet-lite0-": "efficientnet-lite0",
                         "dinov2-vits14-imgfocus-": "dinov2-imgfocus"}  # fmt: skip
 
 
 def _named_encoder(encoder_id: str):
-    """The ``make_image_encoder`` argument of a shipped encoder whose id this is (None: the built-in stand-in,
-    also for a user's file, which must then be passed and is checked against the id)."""
+    """The ``make_image_encoder`` argument of a shipped encoder whose id this is (None, the default, for a
+    user's file, which must then be passed and is checked against the id)."""
     return next((arg for prefix, arg in NAMED_IMAGE_ENCODERS.items() if encoder_id.startswith(prefix)), None)
 
 
@@ -168,8 +172,9 @@ class GenerationResult:
     positions: np.ndarray  # [T, 22, 3]
     rotations: np.ndarray  # [T, 22, 4] quaternions (w, x, y, z): joint 0 global, others local
     contacts: np.ndarray  # [T, 4]
-    tokens: np.ndarray  # [S, n] planned tokens per segment
-    starts: np.ndarray  # [S, 3] start pose (x, z, heading) of each segment
+    tokens: np.ndarray  # [S, n] planned tokens per segment (with the forced overlap tokens)
+    starts: np.ndarray  # [S, 3] start pose (x, z, heading) of each segment's window
+    segment_frames: np.ndarray  # [S] first output frame of each segment
     text: str
     scene: str
     timings: dict  # seconds per stage, summed over segments
@@ -187,7 +192,8 @@ class GenerationResult:
         out.mkdir(parents=True, exist_ok=True)
         files = {}
         write_npz(out / "motion.npz", positions=self.positions, rotations=self.rotations, contacts=self.contacts,
-                  tokens=self.tokens, starts=self.starts, fps=np.int32(self.fps))  # fmt: skip
+                  tokens=self.tokens, starts=self.starts, segment_frames=self.segment_frames,
+                  fps=np.int32(self.fps))  # fmt: skip
         files["npz"] = str(out / "motion.npz")
         bvh.write_bvh(out / "motion.bvh", self.rotations, self.positions[:, 0], fps=self.fps)
         files["bvh"] = str(out / "motion.bvh")
@@ -260,8 +266,9 @@ class Generator:
                 )
         return image_encoder, text_encoder
 
-    def plan(self, text_features, image, key, *, guidance, temperature, top_k, greedy) -> np.ndarray:
-        """Motion token indices [1, n] of one segment (always n codes: END is not allowed mid-motion)."""
+    def plan(self, text_features, image, key, *, guidance, temperature, top_k, greedy, prefix=None) -> np.ndarray:
+        """Motion token indices [1, n] of one segment (always n codes: END is not allowed mid-motion), the first
+        ones forced to ``prefix`` [1, m] when given."""
         from scemos_jax.models.planner import generate as planner_generate
 
         cfg = self.plan_stage.cfg
@@ -272,7 +279,7 @@ class Generator:
         plan = planner_generate(
             self.plan_stage.model, self.plan_state.params, text, jnp.asarray(image, jnp.float32), key,
             text_mask=mask, num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
-            top_k=top_k, greedy=greedy, allow_end=False,
+            top_k=top_k, greedy=greedy, allow_end=False, prefix_tokens=prefix,
         )  # fmt: skip
         return np.asarray(plan.tokens)
 
@@ -290,11 +297,17 @@ class Generator:
         greedy: bool = True,
         refine: bool = True,
         allow_inside: bool = False,
+        overlap: int = DEFAULT_OVERLAP,
     ) -> tuple[GenerationResult, Scene]:
-        """Generates ``segments`` x 80 frames for ``text`` in ``scene`` from ``start`` = (x, z, heading).
+        """Generates ``segments`` segments for ``text`` in ``scene`` from ``start`` = (x, z, heading).
 
-        A start inside a piece of furniture is refused (GenerationError naming it) unless ``allow_inside`` (the
-        evaluation starts seated annotations, "stand up", where the data's pelvis is)."""
+        The first segment is 80 frames. Each later one continues the motion, not just its end position: it
+        starts where the last ``overlap`` tokens of the previous one begin, with those tokens forced as the first
+        ones of its plan (so the causal decoder continues the same body motion), and adds the 80 - 4 x
+        ``overlap`` frames after them (``overlap=0``: a fresh 80-frame window from the last frame's position and
+        heading, as before; the pose then jumps at the seam). A start inside a piece of furniture is refused
+        (GenerationError naming it) unless ``allow_inside`` (the evaluation starts seated annotations, "stand
+        up", where the data's pelvis is)."""
         from scemos_jax.data.planner_data import image_input, pose_channels
         from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
 
@@ -313,7 +326,11 @@ class Generator:
         text_f = self.text_encoder.encode([text.strip()])
         timings["encoders"] += time.perf_counter() - t
         key = jax.random.key(seed)
-        all_pos, all_rot, all_con, tokens, starts, views = [], [], [], [], [], []
+        all_pos, all_rot, all_con, tokens, starts, views, frames = [], [], [], [], [], [], []
+        n_tok = self.tok_stage.cfg.num_tokens
+        if not 0 <= overlap < n_tok:
+            raise GenerationError(f"overlap must be in [0, {n_tok}) tokens, got {overlap}")
+        keep_from = overlap * self.tok_stage.cfg.frames_per_token
         for s in range(segments):
             starts.append((x, z, h))
             t = time.perf_counter()
@@ -326,8 +343,9 @@ class Generator:
             image = image_input(feats, pose)
             timings["encoders"] += time.perf_counter() - t
             t = time.perf_counter()
+            prefix = None if s == 0 or not overlap else tokens[-1][None, -overlap:]
             idx = self.plan(text_f, image, jax.random.fold_in(key, s), guidance=guidance, temperature=temperature,
-                            top_k=top_k, greedy=greedy)  # fmt: skip
+                            top_k=top_k, greedy=greedy, prefix=prefix)  # fmt: skip
             timings["plan"] += time.perf_counter() - t
             t = time.perf_counter()
             st = jnp.asarray([[x, z, h]], jnp.float32)
@@ -343,20 +361,25 @@ class Generator:
             pos = motion.decode_world_positions(raw, np.array([x, z, h], np.float32))
             rot = motion.decode_rotations(raw)
             rot[:, 0] = R.yaw_matrix(np.full(len(rot), h, np.float32)) @ rot[:, 0]
-            all_pos.append(pos)
-            all_rot.append(R.matrix_to_quat(rot))
-            all_con.append((raw[:, motion.CONTACT] > 0.5).astype(np.float32))
+            keep = 0 if prefix is None else keep_from  # the re-decoded overlap was already output
+            frames.append(sum(len(p) for p in all_pos))
+            all_pos.append(pos[keep:])
+            all_rot.append(R.matrix_to_quat(rot)[keep:])
+            all_con.append((raw[keep:, motion.CONTACT] > 0.5).astype(np.float32))
             tokens.append(np.asarray(idx)[0])
             views.append(img)
             _, heading = motion.decode_root(raw)
-            x, z = float(pos[-1, 0, 0]), float(pos[-1, 0, 2])
-            h = float(np.angle(np.exp(1j * (heading[-1] + h))))
+            # the next segment starts at the frame where its first `overlap` tokens (this one's last) begin
+            nxt = len(raw) - keep_from if overlap else len(raw) - 1
+            x, z = float(pos[nxt, 0, 0]), float(pos[nxt, 0, 2])
+            h = float(np.angle(np.exp(1j * (heading[nxt] + h))))
         result = GenerationResult(
             positions=np.concatenate(all_pos).astype(np.float32),
             rotations=np.concatenate(all_rot).astype(np.float32),
             contacts=np.concatenate(all_con),
             tokens=np.stack(tokens).astype(np.int32),
             starts=np.asarray(starts, np.float32),
+            segment_frames=np.asarray(frames, np.int32),
             text=text.strip(),
             scene=sc.name,
             timings={k: round(v, 4) for k, v in timings.items()},

@@ -271,6 +271,15 @@ def test_encoder_layout_and_determinism(encoder):
     assert small.shape == (2, 49, 1280)
 
 
+def test_the_name_works_as_a_path_too(encoder, tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from scemos_jax.features.encoders import make_image_encoder
+
+    monkeypatch.chdir(tmp_path)  # no file of that name here
+    assert make_image_encoder(Path("efficientnet-lite0")).id == encoder.id  # as `--image-encoder` passes it
+
+
 def test_encoder_features_are_local(encoder):
     """Changing a 3 x 3-patch region changes the tokens of that region most. (A 3 x 3 region, since with TF SAME
     padding token j's receptive field is centred at pixel 32 j + 31, half a patch below/right of its patch.)"""

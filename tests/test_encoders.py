@@ -29,7 +29,7 @@ def text_encoder():
 
 @pytest.fixture(scope="module")
 def image_encoder():
-    return make_image_encoder(None)
+    return make_image_encoder("builtin-patchstats")
 
 
 def _cos(a, b):
@@ -118,7 +118,7 @@ def test_text_file_errors(tmp_path, text_encoder):
 
 def test_builtin_image_encoder_warns_and_is_deterministic(caplog, image_encoder):
     with caplog.at_level(logging.WARNING, logger="scemos_jax.features.encoders"):
-        enc = make_image_encoder(None)
+        enc = make_image_encoder("builtin-patchstats")
     assert "stand-in" in caplog.text
     assert enc.id == image_encoder.id and enc.id.startswith(BUILTIN_IMAGE_NAME + "-")
     assert enc.feature_dim == 64

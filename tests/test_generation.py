@@ -9,6 +9,7 @@ import trimesh
 from scemos_jax.bvh import bvh_positions
 from scemos_jax.data.world import WorldConfig, build_world
 from scemos_jax.features.cache import prepare
+from scemos_jax.features.encoders import make_image_encoder
 from scemos_jax.generation import GenerationError, Generator
 from scemos_jax.scene.mesh import SceneMeshError
 from scemos_jax.skeleton import JOINT_NAMES
@@ -25,7 +26,7 @@ def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("gen")
     ds = build_world(root / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8.0, 10.0)), seed=0,
                      progress=False)  # fmt: skip
-    prepare(ds, render_opts=RENDER, progress=False)
+    prepare(ds, image_encoder=make_image_encoder("builtin-patchstats"), render_opts=RENDER, progress=False)
     data = [f"--config.data.path={ds.root}"]
     assert (
         train_tokenizer_main("experiments/tokenizer/ours.py:tiny", root / "run" / "tokenizer", data, progress=False)
@@ -49,11 +50,14 @@ def test_generate_in_a_dataset_scene_writes_motion(gen, run, tmp_path):
     meta = ds.scene_meta(scene)
     start = ((meta.floor_min[0] + meta.floor_max[0]) / 2, (meta.floor_min[1] + meta.floor_max[1]) / 2, 0.5)
     result, sc = gen.generate(scene, "walk to the chair", start=start, segments=2, seed=1)
-    assert result.positions.shape == (160, 22, 3) and result.rotations.shape == (160, 22, 4)
+    assert result.positions.shape == (144, 22, 3) and result.rotations.shape == (144, 22, 4)  # 80 + 80 - 16
     assert result.tokens.shape == (2, 20) and result.tokens.max() < gen.tok_stage.cfg.codebook_size
     np.testing.assert_allclose(result.positions[0, 0, [0, 2]], start[:2], atol=1e-4)  # starts where asked
-    # the second segment starts where the first one ended, with a fresh view
-    np.testing.assert_allclose(result.starts[1, :2], result.positions[79, 0, [0, 2]], atol=1e-4)
+    # the second segment's window starts where the first one's last 4 tokens begin, with a fresh view, and
+    # continues from those tokens
+    np.testing.assert_array_equal(result.segment_frames, [0, 80])
+    np.testing.assert_allclose(result.starts[1, :2], result.positions[64, 0, [0, 2]], atol=1e-4)
+    np.testing.assert_array_equal(result.tokens[1, :4], result.tokens[0, -4:])
     assert len(result.bev) == 2 and result.bev[0].shape == (64, 64, 3)
     np.testing.assert_allclose(np.linalg.norm(result.rotations, axis=-1), 1.0, atol=1e-5)
     files = result.save(tmp_path / "out", sc)
@@ -62,7 +66,7 @@ def test_generate_in_a_dataset_scene_writes_motion(gen, run, tmp_path):
     assert set(files) == {"npz", "bvh", "gif"}
     pos = bvh_positions(files["bvh"])
     np.testing.assert_allclose(pos[:, 0], result.positions[:, 0], atol=1e-5)  # root channels = the pelvis path
-    assert json.loads((tmp_path / "out" / "generation.json").read_text())["frames"] == 160
+    assert json.loads((tmp_path / "out" / "generation.json").read_text())["frames"] == 144
     # reproducible from the seed
     again, _ = gen.generate(scene, "walk to the chair", start=start, segments=2, seed=1)
     np.testing.assert_array_equal(again.positions, result.positions)
@@ -206,3 +210,24 @@ def test_a_start_inside_furniture_is_refused_with_the_object_named(gen, run):
         gen.generate(scene, "walk to the door", start=(cx, cz, 0.0))
     result, _ = gen.generate(scene, "stand up", start=(cx, cz, 0.0), allow_inside=True)  # a seated start
     assert result.positions.shape == (80, 22, 3)
+
+
+def test_segments_continue_the_pose_without_a_seam(gen, run):
+    """At a segment boundary the body moves about as much as between any two frames when the next segment
+    continues from the last tokens (overlap), and jumps when it restarts from the last position alone."""
+    _, ds = run
+    scene = ds.scene_ids[-1]
+    meta = ds.scene_meta(scene)
+    start = ((meta.floor_min[0] + meta.floor_max[0]) / 2, (meta.floor_min[1] + meta.floor_max[1]) / 2, 0.5)
+
+    def jumps(overlap):
+        r, _ = gen.generate(scene, "walk to the chair", start=start, segments=3, seed=2, overlap=overlap,
+                            allow_inside=True)  # fmt: skip
+        step = np.linalg.norm(np.diff(r.positions, axis=0), axis=-1).max(axis=-1)  # [T-1] largest joint move
+        seams = r.segment_frames[1:] - 1  # the step into each segment's first frame
+        return step[seams].max(), np.median(np.delete(step, seams))
+
+    seam, ordinary = jumps(4)
+    cold_seam, _ = jumps(0)
+    assert seam < 4 * ordinary + 0.02, (seam, ordinary)
+    assert seam < cold_seam, (seam, cold_seam)

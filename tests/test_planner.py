@@ -312,3 +312,22 @@ def test_training_memorises_sequences():
     np.testing.assert_array_equal(np.asarray(plan.tokens)[:, : cfg.max_tokens], batch["tokens"])
     np.testing.assert_array_equal(np.asarray(plan.tokens)[:, -1], cfg.end_id)
     np.testing.assert_array_equal(np.asarray(plan.lengths), cfg.max_tokens)
+
+
+def test_prefix_tokens_are_kept_and_the_rest_continues_from_them():
+    """Continuing a motion: the first m tokens are the given ones, and the rest is what the model samples after
+    that prefix -- the same as greedy decoding would give had it produced the prefix itself."""
+    cfg = tiny()
+    m, params = init(cfg)
+    text, mask, image = inputs(cfg, seed=3)
+    key = jax.random.PRNGKey(0)
+    free = np.asarray(generate(m, params, text, image, key, text_mask=mask, allow_end=False).tokens)
+    same = generate(m, params, text, image, key, text_mask=mask, allow_end=False, prefix_tokens=free[:, :3])
+    np.testing.assert_array_equal(np.asarray(same.tokens), free)  # its own prefix: nothing changes
+    forced = (free[:, :3] + 1) % cfg.codebook_size
+    other = np.asarray(generate(m, params, text, image, key, text_mask=mask, allow_end=False,
+                                prefix_tokens=forced).tokens)  # fmt: skip
+    np.testing.assert_array_equal(other[:, :3], forced)
+    assert (other[:, 3:] != free[:, 3:]).any()  # what follows depends on the prefix
+    with pytest.raises(ValueError, match="prefix_tokens must be"):
+        generate(m, params, text, image, key, text_mask=mask, prefix_tokens=free)

@@ -20,6 +20,7 @@ from scemos_jax.data.planner_data import POSE_CHANNELS, PlannerLoader, pose_chan
 from scemos_jax.data.windows import WindowLoader, window_index
 from scemos_jax.data.world import WorldConfig, build_world
 from scemos_jax.features.cache import find_text_cache, find_view_cache, prepare
+from scemos_jax.features.encoders import make_image_encoder
 from scemos_jax.training.logging import read_metrics
 from scemos_jax.training.loop import LOG_DIR
 from scemos_jax.training.planner_run import (
@@ -47,7 +48,8 @@ def run(tmp_path_factory):
     with persistent_compile_cache(base / "jax_cache"):
         ds = build_world(base / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8, 10)), seed=0,
                          progress=False)  # fmt: skip
-        prepare(ds, render_opts={"resolution": 64, "spp": 4}, progress=False)
+        stand_in = make_image_encoder("builtin-patchstats")
+        prepare(ds, image_encoder=stand_in, render_opts={"resolution": 64, "spp": 4}, progress=False)
         runs = base / "runs"
         tok_over = [f"data.path={ds.root}", f"train.batch_size={BATCH}", "train.steps=2", "train.ckpt_every=2"]
         assert train_tokenizer_main(TOKENIZER_CFG, runs / "tokenizer", tok_over, progress=False) == 0

@@ -16,4 +16,4 @@ from experiments.generation.common import EXP, row_config
 
 def get_config(arg=None):
     return row_config("A5: single stage", "a5", tokenizer=f"{EXP}/tokenizer/a1_no_scene.py:cpu",
-                      shares={"refiner": "ours"})  # fmt: skip
+                      image_encoder="builtin-patchstats", shares={"refiner": "ours"})  # fmt: skip

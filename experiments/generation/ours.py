@@ -16,5 +16,5 @@ from experiments.generation.common import EXP, row_config
 
 
 def get_config(arg=None):
-    return row_config("ours", "ours", tokenizer=f"{EXP}/tokenizer/ours.py:cpu",
+    return row_config("ours", "ours", tokenizer=f"{EXP}/tokenizer/ours.py:cpu", image_encoder="builtin-patchstats",
                       refiner=f"{EXP}/refiner/default.py:demo")  # fmt: skip

@@ -95,7 +95,6 @@ def main(argv=None) -> int:
     if not (world / "dataset.json").exists():
         scemos("data", "synth", "--out", world, "--scenes", args.scenes, "--sequences-per-scene",
                args.sequences_per_scene, "--seed", args.seed)  # fmt: skip
-    scemos("data", "prepare", world)
     d = f"--config.data.path={world}"
     for _, row in sorted(rows, key=lambda r: bool(r[1].shares)):  # rows that share stages after the others
         if row.tokenizer:
@@ -103,8 +102,7 @@ def main(argv=None) -> int:
         elif "tokenizer" in row.shares:
             share(out, row, "tokenizer", link=True)
         encoder = make_image_encoder(row.image_encoder or None)
-        if row.image_encoder:
-            scemos("data", "prepare", world, "--image-encoder", row.image_encoder)
+        scemos("data", "prepare", world, *(["--image-encoder", row.image_encoder] if row.image_encoder else []))
         if "planner" not in row.shares:
             train("planner", row.planner, out / row.folder / "planner", args.planner_steps,
                   f"--config.features.image_encoder={encoder.id}", "--config.features.view=corner")  # fmt: skip

@@ -29,6 +29,8 @@ Scores (``metrics`` of the JSON; the same for the ground truth itself under ``gr
   any object whose footprint the ground-truth pelvis enters during the annotation (a seat it gets up from).
 - ``direction_cosine``: cosine between the generated and the ground-truth ground-plane displacement from start
   to end, over the annotations whose ground truth moves at least 0.5 m (does it go the right way).
+- ``seam_jump_m`` / ``frame_jump_m``: the largest joint displacement (m) from one frame to the next at segment
+  boundaries (mean over boundaries) and elsewhere (median over frames); the ground truth has no seams.
 
 The evaluator must have been trained on the run's dataset (checked by dataset digest). Deterministic for a seed:
 sample choice, random headings, the generation seeds (``seed + k``) and the metrics' pools. Writes the JSON
@@ -183,6 +185,19 @@ def _motion_scores(positions: list[np.ndarray], samples: list[Sample], scenes: d
     }
 
 
+def seam_scores(positions: list[np.ndarray], boundaries: list[np.ndarray]) -> dict:
+    """Largest joint step (m) into each segment's first frame (mean over boundaries) and between other frames
+    (median), over motions [T_k, J, 3] with their segment start frames."""
+    at, other = [], []
+    for pos, b in zip(positions, boundaries):
+        step = np.linalg.norm(np.diff(pos, axis=0), axis=-1).max(axis=-1)  # [T-1]
+        idx = np.asarray(b, np.int64) - 1
+        at.extend(step[idx].tolist())
+        other.extend(np.delete(step, idx).tolist())
+    return {"seam_jump_m": float(np.mean(at)) if at else None,
+            "frame_jump_m": float(np.median(other)) if other else None}  # fmt: skip
+
+
 def _embedding_scores(ev, motion_emb, text_emb, text_ids, reference_emb, seed: int) -> dict:
     from scemos_jax.training.evaluator_run import R_PRECISION_REPEATS, half_split_fid, text_motion_metrics
 
@@ -209,12 +224,13 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
     todo = sample_annotations(ds, split, samples, seed, heading, ev.max_frames)
     scenes = {s: _SceneInfo(ds, s, gen.raster_cell) for s in sorted({x.scene for x in todo})}
     norm = ds.normalizer
-    gen_pos, feats, frames = [], [], []
+    gen_pos, feats, frames, seams = [], [], [], []
     timings = {}
     for k, s in enumerate(tqdm(todo, desc=f"generate {split} ({heading} headings)", disable=not progress)):
         result, _ = gen.generate(s.scene, ds.texts[s.text], start=s.pose, segments=s.segments, seed=seed + k,
                                  guidance=guidance, refine=refine, allow_inside=True)  # fmt: skip
         gen_pos.append(np.asarray(result.positions, np.float64))
+        seams.append(result.segment_frames[1:])
         p, r, c, m = pad_motion(result.positions, result.rotations, result.contacts, ev.max_frames)
         f = motion_features(p, r, c, m)
         feats.append(np.where(m[:, None], norm.normalize(f), 0.0).astype(np.float32))
@@ -242,7 +258,8 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "evaluator_step": int(ev.state.step),
         "planner_step": int(gen.plan_state.step),
         "metrics": _embedding_scores(ev, gen_emb, text_emb, text_ids, gt_emb, seed)
-        | _motion_scores(gen_pos, todo, scenes, ds),
+        | _motion_scores(gen_pos, todo, scenes, ds)
+        | seam_scores(gen_pos, seams),
         "ground_truth": _embedding_scores(ev, gt_emb, text_emb, text_ids, None, seed)
         | _motion_scores(gt_pos, todo, scenes, ds),
         "generation_seconds": {k: round(v, 2) for k, v in timings.items()},

@@ -413,7 +413,7 @@ class Plan(NamedTuple):
 def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, num_tokens: int | None = None,
              guidance_scale: float | None = None, temperature: float = 1.0, top_k: int | None = None,
              greedy: bool = True, allow_end: bool = True, uncond: str = "all",
-             return_logits: bool = False) -> Plan:  # fmt: skip
+             return_logits: bool = False, prefix_tokens=None) -> Plan:  # fmt: skip
     """Samples motion tokens autoregressively with a KV cache (one compiled program per shape).
 
     Args:
@@ -429,6 +429,8 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
       allow_end: False forbids END, so exactly ``num_tokens`` codes are produced.
       uncond: what the unconditional branch drops: "all" (text and image), "text" or "image".
       return_logits: also return the guided logits.
+      prefix_tokens: [B, m] int codes (m < num_tokens) that the first m tokens are forced to, the rest sampled
+        after them (continuing a motion from its last tokens); m is traced, so it does not recompile.
     """
     cfg = model.cfg
     num_tokens = cfg.max_tokens if num_tokens is None else int(num_tokens)
@@ -446,10 +448,17 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
     variables = params if "params" in params else {"params": params}
     guided = guidance_scale is not None
     scale = jnp.asarray(1.0 if guidance_scale is None else guidance_scale, jnp.float32)
+    forced = jnp.zeros((image.shape[0], num_tokens), jnp.int32)
+    n_forced = jnp.zeros((), jnp.int32)
+    if prefix_tokens is not None:
+        p = jnp.asarray(prefix_tokens, jnp.int32)
+        if p.ndim != 2 or p.shape[0] != image.shape[0] or p.shape[1] >= num_tokens:
+            raise ValueError(f"generate: prefix_tokens must be [B, m] with m < {num_tokens}, got {p.shape}")
+        forced, n_forced = forced.at[:, : p.shape[1]].set(p), jnp.asarray(p.shape[1], jnp.int32)
     return _planner_decode(
-        model, variables, text, text_mask, image, key, scale, jnp.asarray(temperature, jnp.float32),
-        num_tokens=num_tokens, guided=guided, uncond=uncond, top_k=top_k, greedy=greedy, allow_end=allow_end,
-        return_logits=return_logits,
+        model, variables, text, text_mask, image, key, scale, jnp.asarray(temperature, jnp.float32), forced,
+        n_forced, num_tokens=num_tokens, guided=guided, uncond=uncond, top_k=top_k, greedy=greedy,
+        allow_end=allow_end, return_logits=return_logits,
     )  # fmt: skip
 
 
@@ -457,8 +466,8 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
     jax.jit,
     static_argnames=("model", "num_tokens", "guided", "uncond", "top_k", "greedy", "allow_end", "return_logits"),
 )
-def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, *, num_tokens, guided,
-                    uncond, top_k, greedy, allow_end, return_logits):  # fmt: skip
+def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, forced, n_forced, *,
+                    num_tokens, guided, uncond, top_k, greedy, allow_end, return_logits):  # fmt: skip
     cfg = model.cfg
     b = image.shape[0]
     if guided:  # rows [0, B): conditional, [B, 2B): unconditional
@@ -501,6 +510,7 @@ def _planner_decode(model, variables, text, text_mask, image, key, scale, temper
                 kth = jax.lax.top_k(z, top_k)[0][:, -1:]
                 z = jnp.where(z < kth, -jnp.inf, z)
             nxt = jax.random.categorical(jax.random.fold_in(key, t), z, axis=-1).astype(jnp.int32)
+        nxt = jnp.where(t < n_forced, forced[:, t], nxt)
         nxt = jnp.where(done, cfg.pad_id, nxt)
         done = done | (nxt == cfg.end_id)
         return (cache, nxt, done), (nxt, logits if return_logits else None)
