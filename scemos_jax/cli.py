@@ -168,9 +168,11 @@ def cmd_generate(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from scemos_jax.demo import DemoConfig, run_demo
+    import dataclasses
 
-    run_demo(args.out, DemoConfig(seed=args.seed))
+    from scemos_jax.demo import SIZES, run_demo
+
+    run_demo(args.out, dataclasses.replace(SIZES[args.size], seed=args.seed))
     return 0
 
 
@@ -303,6 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("demo", help="the main job end to end on the built-in synthetic world")
     q.add_argument("--out", type=Path, default=Path("demo_out"))
     q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--size", default="demo", choices=("demo", "cpu"),
+                   help="demo: `make demo` (~15 min); cpu: the CPU recipe (more rooms, ego view; ~2 h)")  # fmt: skip
     q.set_defaults(func=cmd_demo)
     return p
 

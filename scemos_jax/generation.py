@@ -90,6 +90,21 @@ def _named_encoder(encoder_id: str):
     return next((arg for prefix, arg in NAMED_IMAGE_ENCODERS.items() if encoder_id.startswith(prefix)), None)
 
 
+def _crossfade(pos, quat, con, new_pos, new_quat, new_con) -> None:
+    """Blends the last ``len(new_pos)`` frames of a segment (positions [T, J, 3], quaternions [T, J, 4],
+    contacts [T, 4], changed in place) into the next segment's re-decoding of the same tokens: weights rise
+    linearly from 1/(m+1) to m/(m+1); quaternions by normalised lerp on the same hemisphere; contacts switch
+    halfway. Both decodings describe the same motion, so the blend spreads their small difference over m
+    frames instead of a jump at one."""
+    m = len(new_pos)
+    w = (np.arange(1, m + 1, dtype=np.float32) / (m + 1))[:, None, None]
+    pos[-m:] = (1 - w) * pos[-m:] + w * new_pos
+    q_new = np.where(np.sum(quat[-m:] * new_quat, axis=-1, keepdims=True) < 0, -new_quat, new_quat)
+    q = (1 - w) * quat[-m:] + w * q_new
+    quat[-m:] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    con[-m:] = np.where(w[:, :, 0] >= 0.5, new_con, con[-m:])
+
+
 # ----------------------------------------------------------------------------------------------- scenes
 
 
@@ -303,9 +318,10 @@ class Generator:
 
         The first segment is 80 frames. Each later one continues the motion, not just its end position: it
         starts where the last ``overlap`` tokens of the previous one begin, with those tokens forced as the first
-        ones of its plan (so the causal decoder continues the same body motion), and adds the 80 - 4 x
-        ``overlap`` frames after them (``overlap=0``: a fresh 80-frame window from the last frame's position and
-        heading, as before; the pose then jumps at the seam). A start inside a piece of furniture is refused
+        ones of its plan (so the causal decoder continues the same body motion); the previous segment's last
+        4 x ``overlap`` frames are cross-faded into its re-decoding of them, and the 80 - 4 x ``overlap`` frames
+        after them are added (``overlap=0``: a fresh 80-frame window from the last frame's position and heading;
+        the pose then jumps at the seam). A start inside a piece of furniture is refused
         (GenerationError naming it) unless ``allow_inside`` (the evaluation starts seated annotations, "stand
         up", where the data's pelvis is)."""
         from scemos_jax.data.planner_data import image_input, pose_channels
@@ -361,11 +377,16 @@ class Generator:
             pos = motion.decode_world_positions(raw, np.array([x, z, h], np.float32))
             rot = motion.decode_rotations(raw)
             rot[:, 0] = R.yaw_matrix(np.full(len(rot), h, np.float32)) @ rot[:, 0]
-            keep = 0 if prefix is None else keep_from  # the re-decoded overlap was already output
+            quat = R.matrix_to_quat(rot)
+            con = (raw[:, motion.CONTACT] > 0.5).astype(np.float32)
+            keep = 0
+            if prefix is not None:  # the overlap was output by the previous segment: cross-fade into this one
+                keep = keep_from
+                _crossfade(all_pos[-1], all_rot[-1], all_con[-1], pos[:keep], quat[:keep], con[:keep])
             frames.append(sum(len(p) for p in all_pos))
-            all_pos.append(pos[keep:])
-            all_rot.append(R.matrix_to_quat(rot)[keep:])
-            all_con.append((raw[keep:, motion.CONTACT] > 0.5).astype(np.float32))
+            all_pos.append(np.array(pos[keep:]))
+            all_rot.append(np.array(quat[keep:]))
+            all_con.append(np.array(con[keep:]))
             tokens.append(np.asarray(idx)[0])
             views.append(img)
             _, heading = motion.decode_root(raw)

@@ -128,7 +128,7 @@ def test_builtin_image_encoder_warns_and_is_deterministic(caplog, image_encoder)
     np.testing.assert_array_equal(a, image_encoder.encode(imgs))
     np.testing.assert_array_equal(a[3], enc.encode(imgs[3])[0])  # batch-independent
     assert builtin_image_model() == builtin_image_model.__wrapped__()  # the graph itself is deterministic
-    assert make_image_encoder(None, dim=32).feature_dim == 32
+    assert make_image_encoder("builtin-patchstats", dim=32).feature_dim == 32
 
 
 def test_builtin_statistics_values(image_encoder):
@@ -228,3 +228,9 @@ def test_adaptive_pool_bins():
     np.testing.assert_allclose(p[:, :, 0], t.reshape(2, 7, 2, 7, 2).mean(axis=(2, 4)).reshape(2, 49))
     same = np.ones((1, 49, 4), np.float32)
     assert adaptive_avg_pool(same, 7, 7) is same
+
+
+def test_the_default_image_encoder_is_dinov2():
+    pytest.importorskip("onnx")
+    enc = make_image_encoder(None)
+    assert enc.id.startswith("dinov2-vits14-imgfocus-") and enc.feature_dim == 384

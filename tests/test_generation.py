@@ -148,11 +148,12 @@ def test_eval_generation_end_to_end(run, evaluator, tmp_path):
     rec = json.loads(out.read_text())
     assert rec["num_samples"] == 4 and rec["refine"] is True and rec["heading"] == "gt"
     m, gt = rec["metrics"], rec["ground_truth"]
-    for key in ("fid", "mm_dist", "pfc", "foot_skating_cm_s", "contact", "goal_accuracy", "scene_violations"):
+    for key in ("fid", "mm_dist", "pfc", "foot_skating_cm_s", "contact", "goal_accuracy_all", "scene_violations"):
         assert np.isfinite(m[key]) and np.isfinite(gt[key]), key
     assert 0 <= m["r_precision"]["top1"]["mean"] <= m["r_precision"]["top3"]["mean"] <= 1
     # the ground truth reaches its goals and stays on the walkable floor, off furniture it does not use
-    assert gt["goal_accuracy"] == 1.0 and gt["scene_violations"] == 0.0
+    assert gt["goal_accuracy_all"] == 1.0 and gt["goal_accuracy"] in (1.0, None) and gt["scene_violations"] == 0.0
+    assert gt["goal_samples"] == m["goal_samples"] == round((1 - gt["goal_at_start"]) * 4)
     assert "| ground truth | gt |" in out.with_suffix(".md").read_text()
     # deterministic for a seed; --no-refine and random headings give other motion
     again = tmp_path / "again.json"
@@ -162,7 +163,7 @@ def test_eval_generation_end_to_end(run, evaluator, tmp_path):
     assert main([*args, str(raw), "--no-progress", "--no-refine", "--heading", "random", "--name", "A7"]) == 0
     a7 = json.loads(raw.read_text())
     assert a7["refine"] is False and a7["name"] == "A7" and a7["metrics"] != m
-    assert a7["ground_truth"]["goal_accuracy"] == 1.0  # the ground truth is scored from its own poses
+    assert a7["ground_truth"]["goal_accuracy_all"] == 1.0  # the ground truth is scored from its own poses
 
 
 def test_tokenizer_eval_with_the_refiner_changes_only_the_root(run):
@@ -220,14 +221,16 @@ def test_segments_continue_the_pose_without_a_seam(gen, run):
     meta = ds.scene_meta(scene)
     start = ((meta.floor_min[0] + meta.floor_max[0]) / 2, (meta.floor_min[1] + meta.floor_max[1]) / 2, 0.5)
 
+    from scemos_jax.evaluation.generation_eval import seam_scores
+
     def jumps(overlap):
         r, _ = gen.generate(scene, "walk to the chair", start=start, segments=3, seed=2, overlap=overlap,
                             allow_inside=True)  # fmt: skip
-        step = np.linalg.norm(np.diff(r.positions, axis=0), axis=-1).max(axis=-1)  # [T-1] largest joint move
-        seams = r.segment_frames[1:] - 1  # the step into each segment's first frame
-        return step[seams].max(), np.median(np.delete(step, seams))
+        np.testing.assert_allclose(np.linalg.norm(r.rotations, axis=-1), 1.0, atol=1e-5)
+        s = seam_scores([r.positions], [r.segment_frames[1:]])
+        return s["seam_jump_m"], s["frame_jump_m"]
 
     seam, ordinary = jumps(4)
     cold_seam, _ = jumps(0)
-    assert seam < 4 * ordinary + 0.02, (seam, ordinary)
+    assert seam < 3 * ordinary + 0.01, (seam, ordinary)
     assert seam < cold_seam, (seam, cold_seam)

@@ -57,7 +57,10 @@ def tables(results: Path) -> str:
             out.append(markdown_row(rec["name"], protocol, rec["metrics"]))
         out.append("")
         steps = ", ".join(f"{rec['name']}: planner step {rec['planner_step']}" for _, rec in recs)
-        out.append(f"Goal at start (standing still scores): {first['metrics']['goal_at_start']:.3f}. {steps}.")
+        m0 = first["metrics"]
+        out.append(f"Goal accuracy counts the {m0['goal_samples']} annotations that start more than 0.5 m from their "
+                   f"goal; {m0['goal_at_start']:.3f} of all start within reach (sit down, stand up, stay seated). "
+                   f"{steps}.")  # fmt: skip
         out.append("")
     tok = [(label, _load(results / f"tokenizer-ours-test{suffix}.json"))
            for label, suffix in (("ours (refined root)", "-refined"), ("A7: no refiner", ""))]  # fmt: skip

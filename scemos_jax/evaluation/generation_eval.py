@@ -19,18 +19,22 @@ Scores (``metrics`` of the JSON; the same for the ground truth itself under ``gr
   joints in contact with the surface under them; ``contact``: fraction of frames whose lowest sole is within
   5 cm of the surface; ``penetration_mean_mm`` / ``_max_mm``: the body model of scemos_jax/evaluation/metrics.py
   against the scene's height raster. Per motion, then averaged over motions (max: over all).
-- ``goal_accuracy``: the fraction of motions whose final pelvis ends within 0.5 m (ground plane) of the
-  *footprint* of the annotation's target object (0 inside it), and for annotations without a target, of the
-  ground-truth pelvis at the annotation's last frame. ``goal_accuracy_object`` restricts it to annotations with
-  a target; ``goal_at_start`` is the fraction already within reach at the first frame (what standing still
-  scores); ``goal_distance_m`` the mean final distance.
+- ``goal_accuracy`` (paper Table A.2: "navigates to within 0.5 m of the target object"): over the annotations
+  that start *farther* than 0.5 m from their goal (they have to get there: ``goal_samples`` of them), the
+  fraction whose final pelvis ends within 0.5 m (ground plane) of the goal. The goal is the *footprint* of
+  the annotation's target object (distance 0 inside it), and for annotations without a target the
+  ground-truth pelvis at the annotation's last frame. ``goal_accuracy_object``: the same over annotations with
+  a target object; ``goal_accuracy_all``: over every annotation, including the ones that start within reach
+  (sit down, stand up, stay seated: ``goal_at_start`` of them, which is what standing still scores);
+  ``goal_distance_m``: the mean final distance of the annotations that have to move.
 - ``scene_violations``: the fraction of all frames whose pelvis is outside the walkable floor rectangle or inside
   the footprint of a wall or a furniture object it is not meant to touch. Meant to be touched: the target, and
   any object whose footprint the ground-truth pelvis enters during the annotation (a seat it gets up from).
 - ``direction_cosine``: cosine between the generated and the ground-truth ground-plane displacement from start
   to end, over the annotations whose ground truth moves at least 0.5 m (does it go the right way).
-- ``seam_jump_m`` / ``frame_jump_m``: the largest joint displacement (m) from one frame to the next at segment
-  boundaries (mean over boundaries) and elsewhere (median over frames); the ground truth has no seams.
+- ``seam_jump_m`` / ``frame_jump_m``: the largest joint displacement (m) from one frame to the next within the
+  ``SEAM_WINDOW`` steps up to each segment boundary (where a seam or its cross-fade lies; mean over
+  boundaries), and the same over spans of that length that touch no boundary (ordinary motion).
 
 The evaluator must have been trained on the run's dataset (checked by dataset digest). Deterministic for a seed:
 sample choice, random headings, the generation seeds (``seed + k``) and the metrics' pools. Writes the JSON
@@ -54,6 +58,7 @@ from scemos_jax.evaluation import generation_metrics as gm
 from scemos_jax.evaluation import metrics
 
 GOAL_RADIUS = 0.5  # m, paper Table A.2
+SEAM_WINDOW = 17  # frames before a segment's first one that seam_jump_m looks at (a 16-frame cross-fade + 1)
 MIN_DISPLACEMENT = 0.5  # m: annotations whose ground truth moves this far count for direction_cosine
 PROTOCOLS = ("gt", "random")
 COLUMNS = (
@@ -167,17 +172,21 @@ def _motion_scores(positions: list[np.ndarray], samples: list[Sample], scenes: d
         d_gt, d = gt[-1] - gt[0], pos[-1, 0, [0, 2]] - pos[0, 0, [0, 2]]
         if np.linalg.norm(d_gt) >= MIN_DISPLACEMENT:
             per["cos"].append(float(d @ d_gt / max(np.linalg.norm(d) * np.linalg.norm(d_gt), 1e-9)))
-    goal = np.asarray(per["goal"])
+    goal, goal0 = np.asarray(per["goal"]), np.asarray(per["goal0"])
+    move = goal0 > GOAL_RADIUS  # annotations that have to get to their goal
+    reach = lambda sel: gm.goal_accuracy(goal[sel], GOAL_RADIUS) if sel.any() else None  # noqa: E731
     return {
         "pfc": gm.pfc_score(positions),
         "foot_skating_cm_s": float(np.mean(per["skate"])),
         "contact": float(np.mean(per["contact"])),
         "penetration_mean_mm": float(np.mean(per["pen_mean"])),
         "penetration_max_mm": float(np.max(per["pen_max"])),
-        "goal_accuracy": gm.goal_accuracy(goal, GOAL_RADIUS),
-        "goal_accuracy_object": gm.goal_accuracy(goal[has_target], GOAL_RADIUS) if has_target.any() else None,
-        "goal_at_start": gm.goal_accuracy(np.asarray(per["goal0"]), GOAL_RADIUS),
-        "goal_distance_m": float(goal.mean()),
+        "goal_accuracy": reach(move),
+        "goal_accuracy_object": reach(move & has_target),
+        "goal_accuracy_all": gm.goal_accuracy(goal, GOAL_RADIUS),
+        "goal_at_start": gm.goal_accuracy(goal0, GOAL_RADIUS),
+        "goal_samples": int(move.sum()),
+        "goal_distance_m": float(goal[move].mean()) if move.any() else None,
         "scene_violations": float(np.sum(per["viol"]) / np.sum(per["frames"])),
         "direction_cosine": float(np.mean(per["cos"])) if per["cos"] else None,
         "direction_samples": len(per["cos"]),
@@ -185,17 +194,23 @@ def _motion_scores(positions: list[np.ndarray], samples: list[Sample], scenes: d
     }
 
 
-def seam_scores(positions: list[np.ndarray], boundaries: list[np.ndarray]) -> dict:
-    """Largest joint step (m) into each segment's first frame (mean over boundaries) and between other frames
-    (median), over motions [T_k, J, 3] with their segment start frames."""
+def seam_scores(positions: list[np.ndarray], boundaries: list[np.ndarray], window: int = SEAM_WINDOW) -> dict:
+    """Largest joint step (m) from one frame to the next within the ``window`` steps up to each segment's first
+    frame (where a seam, or its cross-fade, lies; mean over boundaries), and the same statistic over the
+    ``window``-step spans that touch no boundary (ordinary motion), over motions [T_k, J, 3] with their segment
+    start frames."""
     at, other = [], []
     for pos, b in zip(positions, boundaries):
         step = np.linalg.norm(np.diff(pos, axis=0), axis=-1).max(axis=-1)  # [T-1]
-        idx = np.asarray(b, np.int64) - 1
-        at.extend(step[idx].tolist())
-        other.extend(np.delete(step, idx).tolist())
+        near = np.zeros(len(step), bool)
+        for f in np.asarray(b, np.int64):
+            near[max(f - window, 0) : f] = True
+            at.append(float(step[max(f - window, 0) : f].max()))
+        for a in range(0, len(step) - window + 1, window):
+            if not near[a : a + window].any():
+                other.append(float(step[a : a + window].max()))
     return {"seam_jump_m": float(np.mean(at)) if at else None,
-            "frame_jump_m": float(np.median(other)) if other else None}  # fmt: skip
+            "frame_jump_m": float(np.mean(other)) if other else None}  # fmt: skip
 
 
 def _embedding_scores(ev, motion_emb, text_emb, text_ids, reference_emb, seed: int) -> dict:

@@ -1,0 +1,20 @@
+"""`scemos demo` sizes: every stage config they name builds, from any working directory."""
+
+import dataclasses
+
+import pytest
+
+from scemos_jax.config import load_config
+from scemos_jax.demo import SIZES, _exp
+from scemos_jax.scene.bev import VIEWS
+
+
+@pytest.mark.parametrize("size", sorted(SIZES))
+def test_demo_sizes_name_configs_that_build(size, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the demo resolves experiments/ against the repository, not the cwd
+    cfg = SIZES[size]
+    for field in ("tokenizer", "planner", "refiner", "evaluator"):
+        config = load_config(_exp(getattr(cfg, field)))
+        assert config.train.steps > 0, field
+    assert cfg.view in VIEWS and cfg.num_scenes >= 3
+    assert dataclasses.replace(cfg, seed=3).seed == 3
