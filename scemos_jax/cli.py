@@ -153,7 +153,7 @@ def cmd_eval_generation(args) -> int:
     return eval_generation_main(
         args.run, args.evaluator, args.out, split=args.split, samples=args.samples, seed=args.seed,
         heading=args.heading, refine=not args.no_refine, guidance=args.guidance, name=args.name,
-        progress=not args.no_progress,
+        progress=not args.no_progress, oracle=args.oracle_tokens,
     )  # fmt: skip
 
 
@@ -281,6 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-refine", action="store_true", help="without the trajectory refiner (Table 1 row A7)")
     q.add_argument("--guidance", type=float, default=2.0)
     q.add_argument("--name", default=None, help="the row's label (default: the run folder's name)")
+    q.add_argument("--oracle-tokens", action="store_true",
+                   help="decode the tokenizer's codes of the true motion, not the planner's (ceiling)")  # fmt: skip
     q.add_argument("--out", type=Path, required=True, help="result JSON (a .md table beside it)")
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=cmd_eval_generation)

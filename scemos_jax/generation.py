@@ -313,6 +313,7 @@ class Generator:
         refine: bool = True,
         allow_inside: bool = False,
         overlap: int = DEFAULT_OVERLAP,
+        tokens: np.ndarray | None = None,
     ) -> tuple[GenerationResult, Scene]:
         """Generates ``segments`` segments for ``text`` in ``scene`` from ``start`` = (x, z, heading).
 
@@ -323,7 +324,8 @@ class Generator:
         after them are added (``overlap=0``: a fresh 80-frame window from the last frame's position and heading;
         the pose then jumps at the seam). A start inside a piece of furniture is refused
         (GenerationError naming it) unless ``allow_inside`` (the evaluation starts seated annotations, "stand
-        up", where the data's pelvis is)."""
+        up", where the data's pelvis is). ``tokens`` [segments, n] replaces the planner's tokens (a diagnostic:
+        the evaluation's ground-truth-token oracle)."""
         from scemos_jax.data.planner_data import image_input, pose_channels
         from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
 
@@ -342,7 +344,7 @@ class Generator:
         text_f = self.text_encoder.encode([text.strip()])
         timings["encoders"] += time.perf_counter() - t
         key = jax.random.key(seed)
-        all_pos, all_rot, all_con, tokens, starts, views, frames = [], [], [], [], [], [], []
+        all_pos, all_rot, all_con, planned, starts, views, frames = [], [], [], [], [], [], []
         n_tok = self.tok_stage.cfg.num_tokens
         if not 0 <= overlap < n_tok:
             raise GenerationError(f"overlap must be in [0, {n_tok}) tokens, got {overlap}")
@@ -359,9 +361,12 @@ class Generator:
             image = image_input(feats, pose)
             timings["encoders"] += time.perf_counter() - t
             t = time.perf_counter()
-            prefix = None if s == 0 or not overlap else tokens[-1][None, -overlap:]
-            idx = self.plan(text_f, image, jax.random.fold_in(key, s), guidance=guidance, temperature=temperature,
-                            top_k=top_k, greedy=greedy, prefix=prefix)  # fmt: skip
+            prefix = None if s == 0 or not overlap else planned[-1][None, -overlap:]
+            if tokens is None:
+                idx = self.plan(text_f, image, jax.random.fold_in(key, s), guidance=guidance,
+                                temperature=temperature, top_k=top_k, greedy=greedy, prefix=prefix)  # fmt: skip
+            else:
+                idx = np.asarray(tokens, np.int32)[s : s + 1]
             timings["plan"] += time.perf_counter() - t
             t = time.perf_counter()
             st = jnp.asarray([[x, z, h]], jnp.float32)
@@ -387,7 +392,7 @@ class Generator:
             all_pos.append(np.array(pos[keep:]))
             all_rot.append(np.array(quat[keep:]))
             all_con.append(np.array(con[keep:]))
-            tokens.append(np.asarray(idx)[0])
+            planned.append(np.asarray(idx)[0])
             views.append(img)
             _, heading = motion.decode_root(raw)
             # the next segment starts at the frame where its first `overlap` tokens (this one's last) begin
@@ -398,7 +403,7 @@ class Generator:
             positions=np.concatenate(all_pos).astype(np.float32),
             rotations=np.concatenate(all_rot).astype(np.float32),
             contacts=np.concatenate(all_con),
-            tokens=np.stack(tokens).astype(np.int32),
+            tokens=np.stack(planned).astype(np.int32),
             starts=np.asarray(starts, np.float32),
             segment_frames=np.asarray(frames, np.int32),
             text=text.strip(),

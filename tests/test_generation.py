@@ -164,6 +164,10 @@ def test_eval_generation_end_to_end(run, evaluator, tmp_path):
     a7 = json.loads(raw.read_text())
     assert a7["refine"] is False and a7["name"] == "A7" and a7["metrics"] != m
     assert a7["ground_truth"]["goal_accuracy_all"] == 1.0  # the ground truth is scored from its own poses
+    oracle = tmp_path / "oracle.json"
+    assert main([*args, str(oracle), "--no-progress", "--oracle-tokens"]) == 0
+    orc = json.loads(oracle.read_text())
+    assert orc["oracle_tokens"] is True and orc["metrics"] != m
 
 
 def test_tokenizer_eval_with_the_refiner_changes_only_the_root(run):

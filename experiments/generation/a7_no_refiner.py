@@ -14,5 +14,5 @@ from experiments.generation.common import row_config
 
 
 def get_config(arg=None):
-    return row_config("A7: no refiner", "ours", refine=False, shares={"tokenizer": "ours", "planner": "ours",
-                                                                      "refiner": "ours"})  # fmt: skip
+    return row_config("A7: no refiner", "ours", refine=False, image_encoder="builtin-patchstats",
+                      shares={"tokenizer": "ours", "planner": "ours", "refiner": "ours"})  # fmt: skip

@@ -2,8 +2,9 @@
 
     python experiments/generation/make_tables.py [--results experiments/generation/results] [--check]
 
-Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator) and
-``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]) and rewrites the block between
+Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
+``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]) and ``curve-*.json`` (curves.py)
+and rewrites the block between
 ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of experiments/generation/README.md. ``--check`` exits 1
 when the README's block is not what the results give.
 """
@@ -18,7 +19,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
-ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner")
+ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner", "ego_view", "oracle")
 START, END = "<!-- tables:start -->", "<!-- tables:end -->"
 
 
@@ -76,6 +77,20 @@ def tables(results: Path) -> str:
             out.append(f"| {label} | {m['mpjpe_mm']:.2f} | {m['mpjve_mm']:.2f} | {m['contact']:.3f} | "
                        f"{m['penetration_mean_mm']:.2f} | {m['penetration_max_mm']:.1f} | {m['codebook_usage']:.3f} | "
                        f"{r['step']} |")  # fmt: skip
+        out.append("")
+    curves = [_load(p) for p in sorted(results.glob("curve-*.json"))]
+    if curves:
+        out.append("**Curves** (`curves.py`: one planner run's checkpoints, test split):")
+        out.append("")
+        out.append("| run | world | starts | planner step | goal acc. | goal acc. (object) | dir. cos | violations "
+                   "| R@1 |")  # fmt: skip
+        out.append("|---|---|---|---|---|---|---|---|---|")
+        for c in curves:
+            for p in c["points"]:
+                cells = [p.get(k) for k in ("goal_accuracy", "goal_accuracy_object", "direction_cosine",
+                                            "scene_violations", "r_precision_top1")]  # fmt: skip
+                out.append(f"| {c['label']} | {Path(c['dataset']).parent.name} | {c['heading']} | {p['step']} | "
+                           + " | ".join("-" if v is None else f"{v:.3f}" for v in cells) + " |")  # fmt: skip
         out.append("")
     return "\n".join(out).rstrip() + "\n"
 

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 HERE = Path(__file__).resolve().parent
 EXP = ROOT / "experiments"
-ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner")
+ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner", "ego_view")
 
 
 def log(msg: str) -> None:
@@ -101,11 +101,12 @@ def main(argv=None) -> int:
             train("tokenizer", row.tokenizer, out / row.folder / "tokenizer", args.tokenizer_steps, d)
         elif "tokenizer" in row.shares:
             share(out, row, "tokenizer", link=True)
-        encoder = make_image_encoder(row.image_encoder or None)
-        scemos("data", "prepare", world, *(["--image-encoder", row.image_encoder] if row.image_encoder else []))
         if "planner" not in row.shares:
+            encoder = make_image_encoder(row.image_encoder or None)
+            scemos("data", "prepare", world, *(["--image-encoder", row.image_encoder] if row.image_encoder else []),
+                   "--view", row.view)  # fmt: skip
             train("planner", row.planner, out / row.folder / "planner", args.planner_steps,
-                  f"--config.features.image_encoder={encoder.id}", "--config.features.view=corner")  # fmt: skip
+                  f"--config.features.image_encoder={encoder.id}", f"--config.features.view={row.view}")  # fmt: skip
         if row.refiner:
             train("refiner", row.refiner, out / row.folder / "refiner", args.refiner_steps)
         elif "refiner" in row.shares:
@@ -133,6 +134,13 @@ def main(argv=None) -> int:
                        protocol, "--seed", args.seed, "--name", row.name, *samples,
                        *([] if row.refine else ["--no-refine"]), "--out", dest, "--no-progress")  # fmt: skip
             shutil.copyfile(dest, args.results / dest.name)
+        # the ceiling of ours without its planner: the tokenizer's codes of the true windows, decoded the same way
+        dest = out / "eval" / f"oracle-{protocol}.json"
+        if not dest.exists():
+            scemos("eval", "generation", "--run", out / "ours", "--evaluator", out / "evaluator", "--heading", protocol,
+                   "--seed", args.seed, "--name", "ours with true tokens", "--oracle-tokens", *samples, "--out", dest,
+                   "--no-progress")  # fmt: skip
+        shutil.copyfile(dest, args.results / dest.name)
     log(f"done; tables: python experiments/generation/make_tables.py --results {args.results}")
     return 0
 

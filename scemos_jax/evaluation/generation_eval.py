@@ -36,6 +36,11 @@ Scores (``metrics`` of the JSON; the same for the ground truth itself under ``gr
   ``SEAM_WINDOW`` steps up to each segment boundary (where a seam or its cross-fade lies; mean over
   boundaries), and the same over spans of that length that touch no boundary (ordinary motion).
 
+``oracle=True`` (``--oracle-tokens``) replaces the planner's tokens by the tokenizer's codes of the ground-truth
+windows at the same places (the first at the annotation's start, each next one where the previous one's
+overlap begins): the ceiling of the tokenizer, causal decoding and refiner on these scores, which tells a
+planner's failures from theirs.
+
 The evaluator must have been trained on the run's dataset (checked by dataset digest). Deterministic for a seed:
 sample choice, random headings, the generation seeds (``seed + k``) and the metrics' pools. Writes the JSON
 (atomically) and a markdown row (:func:`markdown_rows`).
@@ -110,6 +115,26 @@ def sample_annotations(ds, split: str, samples: int | None, seed: int, heading: 
         n_seg = int(np.clip(math.ceil((b - a) / WINDOW), 1, max(1, max_frames // WINDOW)))
         out.append(Sample(si, a, b, tid, seq.scene, span.target, pose, n_seg))
     return out
+
+
+def _oracle_tokens(gen, ds, s: Sample) -> np.ndarray:
+    """The tokenizer's codes [segments, n] of the ground-truth windows the generation's segments stand for:
+    window k starts at ``s.start + k * (80 - 4 * overlap)`` (clamped to the sequence)."""
+    import jax
+
+    from scemos_jax.data.windows import window_features
+    from scemos_jax.generation import DEFAULT_OVERLAP
+
+    cfg = gen.tok_stage.cfg
+    n_frames = cfg.num_tokens * cfg.frames_per_token
+    hop = n_frames - DEFAULT_OVERLAP * cfg.frames_per_token
+    length = ds.sequences[s.seq].length
+    starts = [min(s.start + k * hop, max(length - n_frames, 0)) for k in range(s.segments)]
+    feats, _ = window_features(ds, np.asarray([[s.seq, a] for a in starts], np.int64), n_frames)
+    feats = np.asarray(ds.normalizer.normalize(feats), np.float32)
+    if not hasattr(gen, "_oracle_encode"):
+        gen._oracle_encode = jax.jit(lambda st, f: gen.tok_stage.encode_tokens(st, {"features": f}, None))
+    return np.asarray(gen._oracle_encode(gen.tok_state, feats))
 
 
 def _pose_at(ds, frame: int) -> tuple[float, float, float]:
@@ -226,7 +251,8 @@ def _embedding_scores(ev, motion_emb, text_emb, text_ids, reference_emb, seed: i
 
 def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = "test", samples: int | None = None,
                         seed: int = 0, heading: str = "gt", refine: bool = True, guidance: float = 2.0,
-                        name: str | None = None, progress: bool = True, generator=None) -> dict:  # fmt: skip
+                        name: str | None = None, progress: bool = True, generator=None,
+                        oracle: bool = False) -> dict:  # fmt: skip
     """Generates for the split's annotations with the run in ``run`` and scores it (module docstring)."""
     from scemos_jax.generation import Generator
     from scemos_jax.training.evaluator_run import load_evaluator
@@ -242,8 +268,9 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
     gen_pos, feats, frames, seams = [], [], [], []
     timings = {}
     for k, s in enumerate(tqdm(todo, desc=f"generate {split} ({heading} headings)", disable=not progress)):
+        toks = _oracle_tokens(gen, ds, s) if oracle else None
         result, _ = gen.generate(s.scene, ds.texts[s.text], start=s.pose, segments=s.segments, seed=seed + k,
-                                 guidance=guidance, refine=refine, allow_inside=True)  # fmt: skip
+                                 guidance=guidance, refine=refine, allow_inside=True, tokens=toks)  # fmt: skip
         gen_pos.append(np.asarray(result.positions, np.float64))
         seams.append(result.segment_frames[1:])
         p, r, c, m = pad_motion(result.positions, result.rotations, result.contacts, ev.max_frames)
@@ -267,6 +294,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "split": split,
         "heading": heading,
         "refine": bool(refine),
+        "oracle_tokens": bool(oracle),
         "guidance": guidance,
         "seed": seed,
         "num_samples": len(todo),
@@ -310,10 +338,11 @@ def markdown_rows(record: dict, ground_truth: bool = True) -> str:
 
 
 def eval_generation_main(run, evaluator, out, *, split="test", samples=None, seed=0, heading="gt", refine=True,
-                         guidance=2.0, name=None, progress=True) -> int:  # fmt: skip
+                         guidance=2.0, name=None, progress=True, oracle=False) -> int:  # fmt: skip
     """What ``scemos eval generation`` runs: writes ``out`` (JSON) and ``out`` with ``.md`` (the table rows)."""
     record = evaluate_generation(run, evaluator, split=split, samples=samples, seed=seed, heading=heading,
-                                 refine=refine, guidance=guidance, name=name, progress=progress)  # fmt: skip
+                                 refine=refine, guidance=guidance, name=name, progress=progress,
+                                 oracle=oracle)  # fmt: skip
     out = Path(out)
     io.write_json(out, record)
     table = markdown_header() + "\n" + markdown_rows(record) + "\n"
