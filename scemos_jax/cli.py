@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+DEFAULT_REFINE = "horizontal"  # = scemos_jax.generation.DEFAULT_REFINE (here so that --help stays instant)
+
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     try:
@@ -142,7 +144,9 @@ def cmd_train(args) -> int:
 
 def cmd_eval(args) -> int:
     fn = _resolve(EVAL_STAGES[args.stage])
-    extra = {"refiner": args.refiner} if getattr(args, "refiner", None) else {}
+    extra = {}
+    if getattr(args, "refiner", None):
+        extra = {"refiner": args.refiner, "horizontal": args.refine_mode == "horizontal"}
     fn(args.workdir, args.split, batch_size=args.batch_size, progress=not args.no_progress, **extra)
     return 0
 
@@ -152,7 +156,8 @@ def cmd_eval_generation(args) -> int:
 
     return eval_generation_main(
         args.run, args.evaluator, args.out, split=args.split, samples=args.samples, seed=args.seed,
-        heading=args.heading, refine=not args.no_refine, guidance=args.guidance, name=args.name,
+        heading=args.heading, refine=False if args.no_refine else args.refine_mode, guidance=args.guidance,
+        name=args.name,
         progress=not args.no_progress, oracle=args.oracle_tokens,
     )  # fmt: skip
 
@@ -270,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument(
                 "--refiner", type=Path, default=None, help="a refiner workdir: score with its root (Table 2 A7)"
             )
+            q.add_argument("--refine-mode", default="all", choices=("all", "horizontal"),
+                           help="the refiner replaces the whole root, or only its ground-plane motion")  # fmt: skip
         q.set_defaults(func=cmd_eval)
     q = ev.add_parser("generation", help="generate for a split's annotations and score it (paper Tables 1, A.2)")
     q.add_argument("--run", type=Path, required=True, help="folder with tokenizer/, planner/, refiner/ runs")
@@ -279,6 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--heading", default="gt", choices=("gt", "random"), help="start heading: ground truth or random")
     q.add_argument("--no-refine", action="store_true", help="without the trajectory refiner (Table 1 row A7)")
+    q.add_argument("--refine-mode", default=DEFAULT_REFINE, choices=("all", "horizontal"),
+                   help="the refiner replaces the whole root trajectory, or only its ground-plane motion")  # fmt: skip
     q.add_argument("--guidance", type=float, default=2.0)
     q.add_argument("--name", default=None, help="the row's label (default: the run folder's name)")
     q.add_argument("--oracle-tokens", action="store_true",

@@ -36,6 +36,10 @@ from scemos_jax import rotations as R
 from scemos_jax.models.tokenizer import denormalize, sample_scene_cue, token_cue_points
 
 DEFAULT_OVERLAP = 4  # tokens (16 frames) a segment shares with the one before it
+# The refiner replaces only the ground-plane motion of the root by default: replacing the pelvis height too undoes
+# the scene-aware decoder's grounding (16-room world, test split: reconstruction contact 0.811 against 0.746,
+# penetration 36 against 71 mm; generation contact 0.646 against 0.637, penetration 343 against 372 mm).
+DEFAULT_REFINE = "horizontal"
 
 
 class GenerationError(ValueError):
@@ -243,7 +247,7 @@ class Generator:
         self.render_opts = dict(ids["image"].get("render_opts") or {})
         self.image_encoder, self.text_encoder = self._encoders(image_encoder, text_encoder)
         self._decode = make_causal_decoder(self.tok_stage)
-        self._refine = jax.jit(self.ref_stage.refine)
+        self._refine = jax.jit(self.ref_stage.refine, static_argnums=2)
 
     @classmethod
     def load(cls, run: str | Path, *, image_encoder=None, text_encoder=None) -> Generator:
@@ -310,7 +314,7 @@ class Generator:
         temperature: float = 1.0,
         top_k: int | None = None,
         greedy: bool = True,
-        refine: bool = True,
+        refine: bool | str = DEFAULT_REFINE,
         allow_inside: bool = False,
         overlap: int = DEFAULT_OVERLAP,
         tokens: np.ndarray | None = None,
@@ -324,8 +328,10 @@ class Generator:
         after them are added (``overlap=0``: a fresh 80-frame window from the last frame's position and heading;
         the pose then jumps at the seam). A start inside a piece of furniture is refused
         (GenerationError naming it) unless ``allow_inside`` (the evaluation starts seated annotations, "stand
-        up", where the data's pelvis is). ``tokens`` [segments, n] replaces the planner's tokens (a diagnostic:
-        the evaluation's ground-truth-token oracle)."""
+        up", where the data's pelvis is). ``refine``: "horizontal" (the default) replaces the decoded root's
+        ground-plane motion by the refiner's (the pelvis height stays the scene-aware decoder's), True / "all"
+        the whole root trajectory, False keeps the decoder's. ``tokens`` [segments, n] replaces the planner's
+        tokens (a diagnostic: the evaluation's ground-truth-token oracle)."""
         from scemos_jax.data.planner_data import image_input, pose_channels
         from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
 
@@ -376,7 +382,9 @@ class Generator:
             timings["decode"] += time.perf_counter() - t
             t = time.perf_counter()
             if refine:
-                out = self._refine(self.ref_state.params, out)
+                if refine not in (True, "all", "horizontal"):
+                    raise GenerationError(f"refine must be True, False, 'all' or 'horizontal', got {refine!r}")
+                out = self._refine(self.ref_state.params, out, refine == "horizontal")
             raw = np.asarray(denormalize(out, context["norm_mean"], context["norm_std"]))[0]
             timings["refine"] += time.perf_counter() - t
             pos = motion.decode_world_positions(raw, np.array([x, z, h], np.float32))

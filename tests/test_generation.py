@@ -146,7 +146,7 @@ def test_eval_generation_end_to_end(run, evaluator, tmp_path):
     args = ["eval", "generation", "--run", str(run_dir), "--evaluator", str(evaluator), "--samples", "4", "--out"]
     assert main([*args, str(out), "--no-progress"]) == 0
     rec = json.loads(out.read_text())
-    assert rec["num_samples"] == 4 and rec["refine"] is True and rec["heading"] == "gt"
+    assert rec["num_samples"] == 4 and rec["refine"] == "horizontal" and rec["heading"] == "gt"
     m, gt = rec["metrics"], rec["ground_truth"]
     for key in ("fid", "mm_dist", "pfc", "foot_skating_cm_s", "contact", "goal_accuracy_all", "scene_violations"):
         assert np.isfinite(m[key]) and np.isfinite(gt[key]), key

@@ -19,7 +19,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
-ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner", "ego_view", "oracle")
+ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner", "ours_refine_all", "ego_view", "oracle")
 START, END = "<!-- tables:start -->", "<!-- tables:end -->"
 
 
@@ -64,7 +64,8 @@ def tables(results: Path) -> str:
                    f"{steps}.")  # fmt: skip
         out.append("")
     tok = [(label, _load(results / f"tokenizer-ours-test{suffix}.json"))
-           for label, suffix in (("ours (refined root)", "-refined"), ("A7: no refiner", ""))]  # fmt: skip
+           for label, suffix in (("ours, refiner: ground-plane motion (default)", "-refined-xz"),
+                                 ("ours, refiner: whole root", "-refined"), ("A7: no refiner", ""))]  # fmt: skip
     if all(r for _, r in tok):
         from scemos_jax.evaluation.tokenizer_eval import MARKDOWN_HEADER
 

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 HERE = Path(__file__).resolve().parent
 EXP = ROOT / "experiments"
-ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner", "ego_view")
+ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner", "ours_refine_all", "ego_view")
 
 
 def log(msg: str) -> None:
@@ -119,7 +119,8 @@ def main(argv=None) -> int:
     args.results.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(out / "evaluator" / "eval_test.json", args.results / "evaluator-test.json")
     tok = out / "ours" / "tokenizer"  # Table 2's A7 row: the reconstruction with and without the refiner
-    for suffix, extra in (("", ()), ("_refined", ("--refiner", out / "ours" / "refiner"))):
+    refiner = ("--refiner", out / "ours" / "refiner")
+    for suffix, extra in (("", ()), ("_refined", refiner), ("_refined_xz", (*refiner, "--refine-mode", "horizontal"))):
         if not (tok / f"eval_test{suffix}.json").exists():
             scemos("eval", "tokenizer", "--workdir", tok, "--split", "test", *extra, "--no-progress")
         shutil.copyfile(
@@ -132,7 +133,8 @@ def main(argv=None) -> int:
             if not dest.exists():
                 scemos("eval", "generation", "--run", out / row.folder, "--evaluator", out / "evaluator", "--heading",
                        protocol, "--seed", args.seed, "--name", row.name, *samples,
-                       *([] if row.refine else ["--no-refine"]), "--out", dest, "--no-progress")  # fmt: skip
+                       *(["--refine-mode", row.refine] if row.refine else ["--no-refine"]), "--out", dest,
+                       "--no-progress")  # fmt: skip
             shutil.copyfile(dest, args.results / dest.name)
         # the ceiling of ours without its planner: the tokenizer's codes of the true windows, decoded the same way
         dest = out / "eval" / f"oracle-{protocol}.json"

@@ -250,7 +250,7 @@ def _embedding_scores(ev, motion_emb, text_emb, text_ids, reference_emb, seed: i
 
 
 def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = "test", samples: int | None = None,
-                        seed: int = 0, heading: str = "gt", refine: bool = True, guidance: float = 2.0,
+                        seed: int = 0, heading: str = "gt", refine: bool | str = "horizontal", guidance: float = 2.0,
                         name: str | None = None, progress: bool = True, generator=None,
                         oracle: bool = False) -> dict:  # fmt: skip
     """Generates for the split's annotations with the run in ``run`` and scores it (module docstring)."""
@@ -293,7 +293,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "dataset": str(ds.root),
         "split": split,
         "heading": heading,
-        "refine": bool(refine),
+        "refine": "all" if refine is True else refine,
         "oracle_tokens": bool(oracle),
         "guidance": guidance,
         "seed": seed,
@@ -337,7 +337,7 @@ def markdown_rows(record: dict, ground_truth: bool = True) -> str:
     return "\n".join(rows)
 
 
-def eval_generation_main(run, evaluator, out, *, split="test", samples=None, seed=0, heading="gt", refine=True,
+def eval_generation_main(run, evaluator, out, *, split="test", samples=None, seed=0, heading="gt", refine="horizontal",
                          guidance=2.0, name=None, progress=True, oracle=False) -> int:  # fmt: skip
     """What ``scemos eval generation`` runs: writes ``out`` (JSON) and ``out`` with ``.md`` (the table rows)."""
     record = evaluate_generation(run, evaluator, split=split, samples=samples, seed=seed, heading=heading,

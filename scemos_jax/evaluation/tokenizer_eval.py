@@ -37,6 +37,7 @@ The result is written atomically to ``DIR/eval_<split>.json``; :func:`markdown_r
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -62,8 +63,8 @@ MARKDOWN_HEADER = (
 )
 
 
-def eval_path(workdir: str | Path, split: str, refined: bool = False) -> Path:
-    return Path(workdir) / f"eval_{split}{'_refined' if refined else ''}.json"
+def eval_path(workdir: str | Path, split: str, refined: bool = False, horizontal: bool = False) -> Path:
+    return Path(workdir) / f"eval_{split}{'_refined' if refined else ''}{'_xz' if refined and horizontal else ''}.json"
 
 
 def _eval_fn(stage, refine=None):
@@ -150,13 +151,15 @@ def evaluate_tokenizer(
     progress: bool = True,
     write: bool = True,
     refiner: str | Path | None = None,
+    horizontal: bool = False,
 ) -> dict:
     """Scores the tokenizer of a run on every window of ``split`` (module docstring) and returns the record.
 
     ``batch_size`` defaults to ``config.eval.batch_size``; ``step`` to the latest checkpoint. With ``write`` the
     record is also written to ``workdir/eval_<split>.json`` (atomically). ``refiner``: a ``scemos train refiner``
     workdir whose root trajectory replaces the reconstruction's (the paper's Table 2 row A7 is the reconstruction
-    *without* it); the record then goes to ``eval_<split>_refined.json``.
+    *without* it); the record then goes to ``eval_<split>_refined.json``. ``horizontal``: the refiner replaces
+    only the ground-plane motion, the pelvis height stays the decoder's (``eval_<split>_refined_xz.json``).
     """
     from scemos_jax.data.format import load_dataset
     from scemos_jax.data.windows import WindowLoader
@@ -203,7 +206,8 @@ def evaluate_tokenizer(
 
         ref_stage, ref_state, _, _, _ = load_refiner(refiner, dataset=ds)  # refuses other feature statistics
         refiner_params = ref_state.params
-    fn = _eval_fn(stage, None if refiner is None else ref_stage.refine)
+    fn = _eval_fn(stage, None if refiner is None else functools.partial(ref_stage.refine,
+                                                                         horizontal_only=horizontal))  # fmt: skip
 
     names = ("mpjpe_mm", "mpjve_mm", "contact", "contact_label_acc", "penetration_mean_mm", "mpjpe_local_mm",
              "root_error_mm", "root_height_error_mm", "gt_contact", "gt_penetration_mean_mm")  # fmt: skip
@@ -245,6 +249,7 @@ def evaluate_tokenizer(
         "variant": str(config.get("variant", "")),
         "workdir": str(workdir),
         "refiner": None if refiner is None else str(refiner),
+        "refiner_horizontal_only": bool(horizontal),
         "dataset": str(ds.root),
         "split": split,
         "step": int(meta["step"]),
@@ -283,7 +288,7 @@ def evaluate_tokenizer(
         "seconds": time.perf_counter() - t0,
     }
     if write:
-        io.write_json(eval_path(workdir, split, refiner is not None), record)
+        io.write_json(eval_path(workdir, split, refiner is not None, horizontal), record)
     return record
 
 
@@ -298,9 +303,11 @@ def markdown_row(record: dict) -> str:
 
 
 def eval_tokenizer_main(workdir: str | Path, split: str = "test", *, batch_size: int | None = None,
-                        progress: bool = True, refiner: str | Path | None = None) -> str:  # fmt: skip
+                        progress: bool = True, refiner: str | Path | None = None,
+                        horizontal: bool = False) -> str:  # fmt: skip
     """What ``scemos eval tokenizer`` runs: evaluates, writes the JSON, prints and returns the markdown row."""
-    record = evaluate_tokenizer(workdir, split, batch_size=batch_size, progress=progress, refiner=refiner)
+    record = evaluate_tokenizer(workdir, split, batch_size=batch_size, progress=progress, refiner=refiner,
+                                horizontal=horizontal)  # fmt: skip
     row = markdown_row(record)
     gt = record["ground_truth"]
     print(f"{record['name']} on {split} ({record['num_windows']} windows, step {record['step']}):")
@@ -308,6 +315,6 @@ def eval_tokenizer_main(workdir: str | Path, split: str = "test", *, batch_size:
     print(row)
     print(
         f"ground truth: contact {gt['contact']:.3f}, penetration {gt['penetration_mean_mm']:.2f} / "
-        f"{gt['penetration_max_mm']:.1f} mm; wrote {eval_path(workdir, split, refiner is not None)}"
+        f"{gt['penetration_max_mm']:.1f} mm; wrote {eval_path(workdir, split, refiner is not None, horizontal)}"
     )
     return row

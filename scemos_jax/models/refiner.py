@@ -113,9 +113,13 @@ class TrajectoryRefiner(nn.Module):
         h = nn.silu(self._norm("norm_out")(h))
         return _Conv(ROOT_DIM, 1, zero_init=True, name="conv_out")(h)
 
-    def refine(self, features):
-        """Normalised features [B, T, 268] -> the same with the ROOT slice replaced by the prediction."""
+    def refine(self, features, horizontal_only: bool = False):
+        """Normalised features [B, T, 268] -> the same with the ROOT slice replaced by the prediction; with
+        ``horizontal_only`` only its ground-plane motion (dx, dz), the pelvis height y staying the input's (the
+        scene-aware decoder's, which follows the heightmaps)."""
         root = self(features[..., motion.LOCAL])
+        if horizontal_only:
+            root = jnp.concatenate([root[..., :1], features[..., 1:2], root[..., 2:3]], axis=-1)
         return jnp.concatenate([root, features[..., motion.ROOT.stop :]], axis=-1)
 
 

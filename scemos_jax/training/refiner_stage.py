@@ -94,7 +94,8 @@ class RefinerStage:
         _check(batch, context)
         return self._loss(params, batch, context, False)[1]
 
-    def refine(self, params, features):
-        """Normalised features [B, T, 268] with the ROOT slice replaced by the refiner's prediction."""
-        return self.model.apply({"params": params}, jnp.asarray(features, jnp.float32),
+    def refine(self, params, features, horizontal_only: bool = False):
+        """Normalised features [B, T, 268] with the ROOT slice replaced by the refiner's prediction (only its
+        dx, dz with ``horizontal_only``; TrajectoryRefiner.refine)."""
+        return self.model.apply({"params": params}, jnp.asarray(features, jnp.float32), horizontal_only,
                                 method=TrajectoryRefiner.refine)  # fmt: skip
