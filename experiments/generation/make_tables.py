@@ -3,7 +3,8 @@
     python experiments/generation/make_tables.py [--results experiments/generation/results] [--check]
 
 Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
-``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]) and ``curve-*.json`` (curves.py)
+``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]), ``curve-*.json`` (curves.py) and
+``teacher-forced-*.json`` (teacher_forced.py)
 and rewrites the block between
 ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of experiments/generation/README.md. ``--check`` exits 1
 when the README's block is not what the results give.
@@ -78,6 +79,18 @@ def tables(results: Path) -> str:
             out.append(f"| {label} | {m['mpjpe_mm']:.2f} | {m['mpjve_mm']:.2f} | {m['contact']:.3f} | "
                        f"{m['penetration_mean_mm']:.2f} | {m['penetration_max_mm']:.1f} | {m['codebook_usage']:.3f} | "
                        f"{r['step']} |")  # fmt: skip
+        out.append("")
+    tf = [_load(p) for p in sorted(results.glob("teacher-forced-*.json"))]
+    if tf:
+        out.append("**Teacher-forced next-token accuracy** of the planner (`teacher_forced.py`; train rooms against "
+                   "unseen val/test rooms):")  # fmt: skip
+        out.append("")
+        out.append("| planner | step | train | val | test | train windows |")
+        out.append("|---|---|---|---|---|---|")
+        for r in tf:
+            acc = {k: v["accuracy"] for k, v in r["splits"].items()}
+            out.append(f"| {r['label']} | {r['planner_step']} | {acc['train']:.3f} | {acc['val']:.3f} | "
+                       f"{acc['test']:.3f} | {r['splits']['train']['windows']} |")  # fmt: skip
         out.append("")
     curves = [_load(p) for p in sorted(results.glob("curve-*.json"))]
     if curves:

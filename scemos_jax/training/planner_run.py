@@ -223,7 +223,9 @@ def planner_caches(config: ConfigDict, ds) -> tuple[TextCache, ViewCache]:
     feats = config.get("features") or {}
     text_id, image_id = feats.get("text_encoder", "") or None, feats.get("image_encoder", "") or None
     try:
-        return find_text_cache(ds, text_id), find_view_cache(ds, image_id, feats.get("view", "") or None)
+        # a config without the field predates the ego view: its features are corner views
+        view = feats["view"] if "view" in feats else "corner"
+        return find_text_cache(ds, text_id), find_view_cache(ds, image_id, view or None)
     except CacheError as e:
         raise CacheError(f"planner features: {e}") from None
 
