@@ -326,11 +326,11 @@ class Generator:
         ones of its plan (so the causal decoder continues the same body motion); the previous segment's last
         4 x ``overlap`` frames are cross-faded into its re-decoding of them, and the 80 - 4 x ``overlap`` frames
         after them are added (``overlap=0``: a fresh 80-frame window from the last frame's position and heading;
-        the pose then jumps at the seam). A start inside a piece of furniture is refused
-        (GenerationError naming it) unless ``allow_inside`` (the evaluation starts seated annotations, "stand
-        up", where the data's pelvis is). ``refine``: "horizontal" (the default) replaces the decoded root's
-        ground-plane motion by the refiner's (the pelvis height stays the scene-aware decoder's), True / "all"
-        the whole root trajectory, False keeps the decoder's. ``tokens`` [segments, n] replaces the planner's
+        the pose then jumps at the seam). A start inside a piece of furniture or within 0.2 m of a wall is
+        refused (GenerationError naming it) unless ``allow_inside`` (the evaluation starts where the data's pelvis
+        is: seated for "stand up", on a step beside a wall). ``refine``: "horizontal" (the default) replaces
+        the decoded root's ground-plane motion by the refiner's (the pelvis height stays the scene-aware
+        decoder's), True / "all" the whole root trajectory, False keeps the decoder's. ``tokens`` [segments, n] replaces the planner's
         tokens (a diagnostic: the evaluation's ground-truth-token oracle)."""
         from scemos_jax.data.planner_data import image_input, pose_channels
         from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
@@ -343,7 +343,7 @@ class Generator:
         if start is None:
             start = self._default_start(sc, seed)
         x, z, h = (float(v) for v in start)
-        sc.check_start(x, z, furniture=not allow_inside)
+        sc.check_start(x, z, margin=0.0 if allow_inside else 0.2, furniture=not allow_inside)
         context = self.tok_stage.make_context(rasters=sc.stack)
         timings = {"render": 0.0, "encoders": 0.0, "plan": 0.0, "decode": 0.0, "refine": 0.0}
         t = time.perf_counter()

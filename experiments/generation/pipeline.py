@@ -137,12 +137,14 @@ def main(argv=None) -> int:
                        "--no-progress")  # fmt: skip
             shutil.copyfile(dest, args.results / dest.name)
         # the ceiling of ours without its planner: the tokenizer's codes of the true windows, decoded the same way
+        # (from true headings only: the true tokens describe the motion relative to the true heading)
         dest = out / "eval" / f"oracle-{protocol}.json"
-        if not dest.exists():
+        if protocol == "gt" and not dest.exists():
             scemos("eval", "generation", "--run", out / "ours", "--evaluator", out / "evaluator", "--heading", protocol,
                    "--seed", args.seed, "--name", "ours with true tokens", "--oracle-tokens", *samples, "--out", dest,
                    "--no-progress")  # fmt: skip
-        shutil.copyfile(dest, args.results / dest.name)
+        if dest.exists():
+            shutil.copyfile(dest, args.results / dest.name)
     log(f"done; tables: python experiments/generation/make_tables.py --results {args.results}")
     return 0
 
