@@ -330,8 +330,8 @@ class Generator:
         refused (GenerationError naming it) unless ``allow_inside`` (the evaluation starts where the data's pelvis
         is: seated for "stand up", on a step beside a wall). ``refine``: "horizontal" (the default) replaces
         the decoded root's ground-plane motion by the refiner's (the pelvis height stays the scene-aware
-        decoder's), True / "all" the whole root trajectory, False keeps the decoder's. ``tokens`` [segments, n] replaces the planner's
-        tokens (a diagnostic: the evaluation's ground-truth-token oracle)."""
+        decoder's), True / "all" the whole root trajectory, False keeps the decoder's. ``tokens`` [segments, n]
+        replaces the planner's tokens (a diagnostic: the evaluation's ground-truth-token oracle)."""
         from scemos_jax.data.planner_data import image_input, pose_channels
         from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
 
