@@ -5,7 +5,7 @@
 Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
 ``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]), ``curve-*.json`` (curves.py) and
 ``teacher-forced-*.json`` (teacher_forced.py)
-and rewrites the block between
+and ``recipe-cpu-<gt|random>.json`` (the eval of ``scemos demo --size cpu``), and rewrites the block between
 ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of experiments/generation/README.md. ``--check`` exits 1
 when the README's block is not what the results give.
 """
@@ -79,6 +79,18 @@ def tables(results: Path) -> str:
             out.append(f"| {label} | {m['mpjpe_mm']:.2f} | {m['mpjve_mm']:.2f} | {m['contact']:.3f} | "
                        f"{m['penetration_mean_mm']:.2f} | {m['penetration_max_mm']:.1f} | {m['codebook_usage']:.3f} | "
                        f"{r['step']} |")  # fmt: skip
+        out.append("")
+    recipe = [(h, _load(results / f"recipe-cpu-{h}.json")) for h in ("gt", "random")]
+    if all(r for _, r in recipe):
+        r0 = recipe[0][1]
+        out.append(f"**The CPU recipe** (`scemos demo --size cpu`: its own 24-room world, DINOv2 ViT-S/14 features "
+                   f"of the ego view, planner step {r0['planner_step']}; {r0['num_samples']} test annotations, "
+                   f"{r0['metrics']['goal_samples']} of which must move to their goal):")  # fmt: skip
+        out.append("")
+        out.append(markdown_header())
+        for h, r in recipe:
+            out.append(markdown_row("ground truth", h, r["ground_truth"]))
+            out.append(markdown_row("recipe", h, r["metrics"]))
         out.append("")
     tf = [_load(p) for p in sorted(results.glob("teacher-forced-*.json"))]
     if tf:
