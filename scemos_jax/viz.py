@@ -136,15 +136,21 @@ def top_view(mesh, meta, positions: np.ndarray, *, size: int = 640, poses: int =
     return img
 
 
+def animation_bounds(mesh, positions: np.ndarray, reach: float = 4.0) -> np.ndarray:
+    """[2, 3] world bounds a user mesh's animation frames (no metadata to give its floor): the mesh within
+    ``reach`` metres of the motion, and the motion itself, so the furniture around the body is in view even on a
+    large mesh."""
+    lo, hi = positions.reshape(-1, 3).min(0), positions.reshape(-1, 3).max(0)
+    b = np.asarray(mesh.bounds, np.float64)
+    near = np.clip(b, lo - reach, hi + reach)
+    return np.stack([np.minimum(near[0], lo), np.maximum(near[1], hi)])
+
+
 def animate(mesh, meta, positions: np.ndarray, out: str | Path, *, fps: int = 20, every: int = 2, size: int = 420,
             caption: str | None = None) -> Path:  # fmt: skip
     """Animated GIF of the skeleton in the scene from an elevated corner; one frame of every ``every``."""
     out = Path(out)
-    lo = positions.reshape(-1, 3).min(0)
-    hi = positions.reshape(-1, 3).max(0)
-    cam = Camera.corner(meta if meta is not None else mesh.bounds, size)
-    if meta is None:
-        cam = Camera(np.array([lo[0] - 2.5, 3.0, lo[2] - 2.5]), (lo + hi) / 2, size)
+    cam = Camera.corner(meta if meta is not None else animation_bounds(mesh, positions), size)
     bg = draw_scene(mesh, meta, cam)
     if caption:
         ImageDraw.Draw(bg).text((8, 8), caption, fill=(0, 0, 0))

@@ -49,3 +49,22 @@ def test_animation_gif(tmp_path):
     im.seek(9)
     last = np.asarray(im.convert("RGB")).astype(int)
     assert np.abs(first - last).sum() > 0  # the body moved
+
+
+def test_animation_of_a_user_mesh_frames_the_furniture_near_the_body():
+    """A user mesh without metadata: a 6 x 6 m floor with one box in a corner, the body walking in the other
+    half. The GIF's camera must see the box as well as the body."""
+    floor = trimesh.creation.box(extents=(6, 0.02, 6))
+    floor.apply_translation((0, -0.01, 0))
+    box = trimesh.creation.box(extents=(0.8, 0.5, 0.8))
+    box.apply_translation((2.4, 0.25, 2.4))
+    mesh = trimesh.util.concatenate([floor, box])
+    pos, _ = gait(60, heading=np.pi, start=(-1.5, -1.0))  # walks away from the box
+    cam = viz.Camera.corner(viz.animation_bounds(mesh, pos), 420)
+    for p in ([2.4, 0.25, 2.4], pos[0, 0], pos[-1, 0]):
+        uv, depth = cam.project(np.asarray(p, np.float64))
+        assert depth > 0 and (0 <= uv).all() and (uv < 420).all(), p
+    # a large mesh: the view stays within reach of the body, not the whole 100 m floor
+    huge = trimesh.creation.box(extents=(100, 0.02, 100))
+    b = viz.animation_bounds(huge, pos)
+    assert (b[1] - b[0])[[0, 2]].max() < 15
