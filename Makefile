@@ -14,7 +14,7 @@ PYTEST_ARGS ?=
 
 .PHONY: demo test test-fast lint bench lock system clean-venv
 
-$(STAMP): requirements.lock pyproject.toml
+$(STAMP): requirements.lock pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -r requirements.lock
