@@ -38,7 +38,7 @@ import importlib.metadata
 import os
 from pathlib import Path
 
-from .efficientnet import _write_atomic, cache_dir
+from .efficientnet import cache_dir, cached_model
 from .encoders import EncoderError, ImageEncoder, _sha256
 
 NAME = "dinov2-vits14-imgfocus"
@@ -132,13 +132,7 @@ def dinov2_imgfocus_onnx(source: str | os.PathLike | None = None, cache: str | o
         raise EncoderError(f"{source}: ONNX model file not found")
     sha = _sha256(source)
     path = Path(cache if cache is not None else cache_dir()) / f"{NAME}-s{sha[:16]}-g{GRAPH_VERSION}.onnx"
-    if not path.is_file():
-        model = backbone_model(source, source_sha256=sha)
-        try:
-            _write_atomic(path, model)
-        except OSError as e:
-            raise EncoderError(f"{path}: cannot write the extracted {NAME} encoder ({e})") from None
-    return path
+    return cached_model(path, lambda: backbone_model(source, source_sha256=sha), f"extracted {NAME} encoder")
 
 
 def dinov2_imgfocus_encoder(

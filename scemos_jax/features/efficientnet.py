@@ -529,6 +529,18 @@ def _write_atomic(path: Path, data: bytes) -> None:
         raise
 
 
+def cached_model(path: Path, build, what: str) -> Path:
+    """``path``, made once from ``build() -> bytes`` and written atomically (:func:`_write_atomic`); an existing
+    file is reused as it is. ``what`` names the model in the error of a failed write."""
+    if not path.is_file():
+        model = build()
+        try:
+            _write_atomic(path, model)
+        except OSError as e:
+            raise EncoderError(f"{path}: cannot write the {what} ({e})") from None
+    return path
+
+
 def efficientnet_lite0_onnx(weights: str | os.PathLike | None = None, cache: str | os.PathLike | None = None) -> Path:
     """The cached ONNX file of EfficientNet-Lite0 for the weight file ``weights`` (default: the shipped one),
     built on first use under ``cache`` (default :func:`cache_dir`). Another weight file (by sha256) gives
@@ -538,13 +550,11 @@ def efficientnet_lite0_onnx(weights: str | os.PathLike | None = None, cache: str
         raise EncoderError(f"{weights}: weight file not found")
     sha = _sha256(weights)
     path = Path(cache if cache is not None else cache_dir()) / f"{NAME}-w{sha[:16]}-g{GRAPH_VERSION}.onnx"
-    if not path.is_file():
-        model = efficientnet_lite0_model(read_legacy_torch_pickle(weights), src=str(weights), weights_sha256=sha)
-        try:
-            _write_atomic(path, model)
-        except OSError as e:
-            raise EncoderError(f"{path}: cannot write the built {NAME} encoder ({e})") from None
-    return path
+
+    def build() -> bytes:
+        return efficientnet_lite0_model(read_legacy_torch_pickle(weights), src=str(weights), weights_sha256=sha)
+
+    return cached_model(path, build, f"built {NAME} encoder")
 
 
 def efficientnet_lite0_encoder(
