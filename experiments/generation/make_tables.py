@@ -4,7 +4,7 @@
 
 Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
 ``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]), ``curve-*.json`` (curves.py) and
-``teacher-forced-*.json`` (teacher_forced.py)
+``teacher-forced-*.json`` (teacher_forced.py), ``sweep-*.json`` (evaluations at other guidance scales)
 and ``recipe-cpu-<gt|random>.json`` (the eval of ``scemos demo --size cpu``), and rewrites the block between
 ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of experiments/generation/README.md. ``--check`` exits 1
 when the README's block is not what the results give.
@@ -103,6 +103,18 @@ def tables(results: Path) -> str:
             acc = {k: v["accuracy"] for k, v in r["splits"].items()}
             out.append(f"| {r['label']} | {r['planner_step']} | {acc['train']:.3f} | {acc['val']:.3f} | "
                        f"{acc['test']:.3f} | {r['splits']['train']['windows']} |")  # fmt: skip
+        out.append("")
+    sweep = sorted((_load(p) for p in results.glob("sweep-*.json")), key=lambda r: (r["name"], r["guidance"]))
+    if sweep:
+        out.append("**Guidance scale** (`scemos eval generation --guidance S`, greedy decoding):")
+        out.append("")
+        out.append("| row | starts | guidance | goal acc. | dir. cos | violations | R@1 | FID |")
+        out.append("|---|---|---|---|---|---|---|---|")
+        for r in sweep:
+            m = r["metrics"]
+            out.append(f"| {r['name']} | {r['heading']} | {r['guidance']:g} | {m['goal_accuracy']:.3f} | "
+                       f"{m['direction_cosine']:.2f} | {m['scene_violations']:.3f} | "
+                       f"{m['r_precision']['top1']['mean']:.3f} | {m['fid']:.3f} |")  # fmt: skip
         out.append("")
     curves = [_load(p) for p in sorted(results.glob("curve-*.json"))]
     if curves:

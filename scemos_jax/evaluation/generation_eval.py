@@ -53,6 +53,7 @@ import math
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -117,11 +118,10 @@ def sample_annotations(ds, split: str, samples: int | None, seed: int, heading: 
     return out
 
 
-def _oracle_tokens(gen, ds, s: Sample) -> np.ndarray:
-    """The tokenizer's codes [segments, n] of the ground-truth windows the generation's segments stand for:
-    window k starts at ``s.start + k * (80 - 4 * overlap)`` (clamped to the sequence)."""
-    import jax
-
+def _oracle_tokens(encode, gen, ds, s: Sample) -> np.ndarray:
+    """The tokenizer's codes [segments, n] (``encode(state, normalised features)``) of the ground-truth windows
+    the generation's segments stand for: window k starts at ``s.start + k * (80 - 4 * overlap)`` (clamped to the
+    sequence)."""
     from scemos_jax.data.windows import window_features
     from scemos_jax.generation import DEFAULT_OVERLAP
 
@@ -132,9 +132,7 @@ def _oracle_tokens(gen, ds, s: Sample) -> np.ndarray:
     starts = [min(s.start + k * hop, max(length - n_frames, 0)) for k in range(s.segments)]
     feats, _ = window_features(ds, np.asarray([[s.seq, a] for a in starts], np.int64), n_frames)
     feats = np.asarray(ds.normalizer.normalize(feats), np.float32)
-    if not hasattr(gen, "_oracle_encode"):
-        gen._oracle_encode = jax.jit(lambda st, f: gen.tok_stage.encode_tokens(st, {"features": f}, None))
-    return np.asarray(gen._oracle_encode(gen.tok_state, feats))
+    return np.asarray(encode(gen.tok_state, feats))
 
 
 def _pose_at(ds, frame: int) -> tuple[float, float, float]:
@@ -265,10 +263,11 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
     todo = sample_annotations(ds, split, samples, seed, heading, ev.max_frames)
     scenes = {s: _SceneInfo(ds, s, gen.raster_cell) for s in sorted({x.scene for x in todo})}
     norm = ds.normalizer
+    encode = jax.jit(lambda st, f: gen.tok_stage.encode_tokens(st, {"features": f}, None)) if oracle else None
     gen_pos, feats, frames, seams = [], [], [], []
     timings = {}
     for k, s in enumerate(tqdm(todo, desc=f"generate {split} ({heading} headings)", disable=not progress)):
-        toks = _oracle_tokens(gen, ds, s) if oracle else None
+        toks = _oracle_tokens(encode, gen, ds, s) if oracle else None
         result, _ = gen.generate(s.scene, ds.texts[s.text], start=s.pose, segments=s.segments, seed=seed + k,
                                  guidance=guidance, refine=refine, allow_inside=True, tokens=toks)  # fmt: skip
         gen_pos.append(np.asarray(result.positions, np.float64))
