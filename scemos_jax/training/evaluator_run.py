@@ -222,7 +222,8 @@ def half_split_fid(emb: np.ndarray, seed: int = 0) -> float | None:
 
 
 def eval_evaluator_main(workdir, split: str = "test", *, batch_size=None, progress: bool = True) -> str:
-    """What ``scemos eval evaluator`` runs: writes ``eval_<split>.json`` and prints the summary."""
+    """What ``scemos eval evaluator`` runs: writes ``eval_<split>.json`` and prints the summary (``batch_size``
+    is taken for the uniform ``scemos eval`` signature; segments are embedded in fixed batches of EMBED_BATCH)."""
     r = evaluate_evaluator(workdir, split, progress=progress)
     rp = r["metrics"]["r_precision"]
     line = (f"evaluator on {split} ground truth ({r['num_segments']} segments, {r['distinct_texts']} texts, step "
