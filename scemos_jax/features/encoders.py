@@ -384,17 +384,20 @@ def make_image_encoder(path: str | os.PathLike | None, **opts) -> ImageEncoder:
 # -------------------------------------------------------------------------------------------------- text
 
 
-def _dist_file(dist: str, suffix: str) -> Path:
+def _dist_file(dist: str, suffix: str, *, needed_by: str = "the default text encoder",
+               install: str | None = None) -> Path:  # fmt: skip
     """A file shipped by an installed distribution, found through its file list (folder names may have
-    hyphens, so these are not importable packages)."""
+    hyphens, so these are not importable packages). Errors say what needs it (``needed_by``) and how to
+    install it (``install``, default ``pip install <dist>``)."""
+    install = install or f"pip install {dist}"
     try:
         d = importlib.metadata.distribution(dist)
     except importlib.metadata.PackageNotFoundError:
-        raise EncoderError(f"the default text encoder needs the package {dist!r} (pip install {dist})") from None
+        raise EncoderError(f"{needed_by} needs the package {dist!r} ({install})") from None
     for f in d.files or ():
         if str(f).replace("\\", "/").endswith(suffix):
             return Path(d.locate_file(f))
-    raise EncoderError(f"package {dist!r} is installed but ships no file ending in {suffix!r}")
+    raise EncoderError(f"package {dist!r} is installed but ships no file ending in {suffix!r} ({install})")
 
 
 def default_text_model() -> tuple[Path, Path]:
