@@ -304,7 +304,7 @@ class Generator:
 
     def generate(
         self,
-        scene: str | Path,
+        scene: str | Path | Scene,
         text: str,
         *,
         start: tuple[float, float, float] | None = None,
@@ -319,7 +319,8 @@ class Generator:
         overlap: int = DEFAULT_OVERLAP,
         tokens: np.ndarray | None = None,
     ) -> tuple[GenerationResult, Scene]:
-        """Generates ``segments`` segments for ``text`` in ``scene`` from ``start`` = (x, z, heading).
+        """Generates ``segments`` segments for ``text`` in ``scene`` (a scene id, a mesh file, or a :class:`Scene`
+        already loaded with :func:`load_scene`) from ``start`` = (x, z, heading).
 
         The first segment is 80 frames. Each later one continues the motion, not just its end position: it
         starts where the last ``overlap`` tokens of the previous one begin, with those tokens forced as the first
@@ -339,7 +340,7 @@ class Generator:
             raise GenerationError("the prompt is empty: describe the motion, e.g. 'walk to the chair and sit down'")
         if segments < 1:
             raise GenerationError(f"segments must be >= 1, got {segments}")
-        sc = load_scene(scene, self.dataset, self.raster_cell)
+        sc = scene if isinstance(scene, Scene) else load_scene(scene, self.dataset, self.raster_cell)
         if start is None:
             start = self._default_start(sc, seed)
         x, z, h = (float(v) for v in start)

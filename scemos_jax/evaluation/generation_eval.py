@@ -148,11 +148,13 @@ class _SceneInfo:
     """Per scene: the height raster and the footprints the violation and goal scores need."""
 
     def __init__(self, ds, scene: str, raster_cell: float):
+        from scemos_jax.generation import load_scene
         from scemos_jax.scene.raster import scene_raster
 
-        self.meta = ds.scene_meta(scene)
+        self.scene = load_scene(scene, ds, raster_cell)  # what generation runs in, loaded once per scene
+        self.meta = self.scene.meta
         cache = ds.root / "cache" / "rasters" / f"{scene}.raster-{raster_cell * 1000:g}mm.npz"
-        self.raster = scene_raster(ds.scene_mesh_path(scene), raster_cell, cache=cache)
+        self.raster = scene_raster(ds.scene_mesh_path(scene), raster_cell, cache=cache)  # the unpadded float64 one
         objs = [o for o in self.meta.objects if o.label != "floor"]
         self.names = [o.name for o in objs]
         self.lo = np.asarray([np.asarray(o.box_min)[[0, 2]] for o in objs], np.float64).reshape(-1, 2)
@@ -268,8 +270,9 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
     timings = {}
     for k, s in enumerate(tqdm(todo, desc=f"generate {split} ({heading} headings)", disable=not progress)):
         toks = _oracle_tokens(encode, gen, ds, s) if oracle else None
-        result, _ = gen.generate(s.scene, ds.texts[s.text], start=s.pose, segments=s.segments, seed=seed + k,
-                                 guidance=guidance, refine=refine, allow_inside=True, tokens=toks)  # fmt: skip
+        result, _ = gen.generate(scenes[s.scene].scene, ds.texts[s.text], start=s.pose, segments=s.segments,
+                                 seed=seed + k, guidance=guidance, refine=refine, allow_inside=True,
+                                 tokens=toks)  # fmt: skip
         gen_pos.append(np.asarray(result.positions, np.float64))
         seams.append(result.segment_frames[1:])
         p, r, c, m = pad_motion(result.positions, result.rotations, result.contacts, ev.max_frames)
