@@ -57,7 +57,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from scemos_jax import io, motion
+from scemos_jax import io
 from scemos_jax.data.segments import motion_features, pad_motion, segment_index
 from scemos_jax.data.windows import WINDOW
 from scemos_jax.evaluation import generation_metrics as gm
@@ -104,13 +104,15 @@ def sample_annotations(ds, split: str, samples: int | None, seed: int, heading: 
     else:
         chosen = np.sort(rng.choice(len(segs), samples, replace=False))
     headings = rng.uniform(-math.pi, math.pi, len(segs))  # drawn for all, so a sample's heading is fixed
+    from scemos_jax.data.planner_data import window_starts
+
+    poses = window_starts(ds, segs[chosen, :2])  # [N, 3] the true pose at each annotation's first frame
     out = []
-    for k in chosen:
+    for k, (x, z, h) in zip(chosen, poses.tolist()):
         si, a, b, tid = (int(v) for v in segs[k])
         seq = ds.sequences[si]
         span = next(t for t in seq.texts if (t.start, t.end) == (a, b) and ds.text_index[t.text] == tid)
-        frame = seq.offset + a
-        pose = _pose_at(ds, frame)
+        pose = (x, z, h)
         if heading == "random":
             pose = (pose[0], pose[1], float(headings[k]))
         n_seg = int(np.clip(math.ceil((b - a) / WINDOW), 1, max(1, max_frames // WINDOW)))
@@ -133,15 +135,6 @@ def _oracle_tokens(encode, gen, ds, s: Sample) -> np.ndarray:
     feats, _ = window_features(ds, np.asarray([[s.seq, a] for a in starts], np.int64), n_frames)
     feats = np.asarray(ds.normalizer.normalize(feats), np.float32)
     return np.asarray(encode(gen.tok_state, feats))
-
-
-def _pose_at(ds, frame: int) -> tuple[float, float, float]:
-    from scemos_jax.rotations import quat_to_rot6d
-
-    pos = np.asarray(ds.positions[frame : frame + 1])[None]  # [1, 1, J, 3]
-    rot = quat_to_rot6d(np.asarray(ds.rotations[frame : frame + 1])).astype(np.float32)[None]
-    x, z, h = motion.start_pose(pos, rot)[0]
-    return float(x), float(z), float(h)
 
 
 class _SceneInfo:
