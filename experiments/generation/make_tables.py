@@ -20,7 +20,9 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
-ROWS = ("ours", "a5_single_stage", "a6_efficientnet", "a7_no_refiner", "ours_refine_all", "ego_view", "oracle")
+from experiments.generation.pipeline import ROWS as PIPELINE_ROWS  # noqa: E402
+
+ROWS = (*PIPELINE_ROWS, "oracle")  # the pipeline's rows, then its true-token ceiling
 START, END = "<!-- tables:start -->", "<!-- tables:end -->"
 
 

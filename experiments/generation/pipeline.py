@@ -41,20 +41,18 @@ def scemos(*args) -> None:
     subprocess.run([sys.executable, "-m", "scemos_jax.cli", *map(str, args)], check=True, cwd=ROOT)
 
 
-def trained(workdir: Path, steps: int) -> bool:
-    ck = workdir / "checkpoints"
-    return ck.is_dir() and any(p.name.isdigit() and int(p.name) >= steps for p in ck.iterdir())
-
-
 def train(stage: str, config: str, workdir: Path, steps: int, *overrides: str) -> None:
-    if steps and trained(workdir, steps):
+    """``scemos train`` unless the workdir already holds a checkpoint at ``steps`` (0: the config's)."""
+    from scemos_jax.config import load_config
+    from scemos_jax.training.restore import checkpoint_steps
+
+    steps = steps or int(load_config(str(ROOT / config)).train.steps)
+    done = checkpoint_steps(workdir)
+    if done and done[-1] >= steps:
         log(f"{workdir} is trained to step {steps}")
         return
-    if not steps and (workdir / "checkpoints").is_dir() and any((workdir / "checkpoints").iterdir()):
-        log(f"{workdir} is trained")
-        return
-    extra = [f"--config.train.steps={steps}"] if steps else []
-    scemos("train", stage, "--config", ROOT / config, "--workdir", workdir, *extra, *overrides, "--no-progress")
+    scemos("train", stage, "--config", ROOT / config, "--workdir", workdir, f"--config.train.steps={steps}",
+           *overrides, "--no-progress")  # fmt: skip
 
 
 def share(out: Path, row, stage: str, link: bool) -> None:
