@@ -53,6 +53,12 @@ def motion_features(positions, rot6d, contacts, frames=None):
     return feats.astype(np.float32)
 
 
+def normalize_masked(normalizer, features: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Raw features [..., L, 268] z-normalised with ``normalizer``, padding frames (``frames`` [..., L] False)
+    set to 0: the evaluator's input."""
+    return np.where(frames[..., None], normalizer.normalize(features), 0.0).astype(np.float32)
+
+
 def pad_motion(positions, quats, contacts, max_frames: int = MAX_FRAMES):
     """One motion [T, J, 3] / [T, J, 4] / [T, 4] -> the first ``max_frames`` frames, padded by repeating its last
     frame: (positions, rot6d, contacts, frames mask [max_frames])."""
@@ -140,7 +146,7 @@ class SegmentLoader:
         offsets = None if rng is None else np.floor(rng.random(len(seg)) * (spare + 1)).astype(np.int64)
         feats, frames = segment_features(self.ds, seg, offsets, self.max_frames)
         if self.normalizer is not None:
-            feats = np.where(frames[..., None], self.normalizer.normalize(feats), 0.0).astype(np.float32)
+            feats = normalize_masked(self.normalizer, feats, frames)
         return {
             "features": feats,
             "frames": frames,

@@ -58,7 +58,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from scemos_jax import io
-from scemos_jax.data.segments import motion_features, pad_motion, segment_index
+from scemos_jax.data.segments import motion_features, normalize_masked, pad_motion, segment_index
 from scemos_jax.data.windows import WINDOW
 from scemos_jax.evaluation import generation_metrics as gm
 from scemos_jax.evaluation import metrics
@@ -257,7 +257,6 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
     ev.check_dataset(ds, f"the run {run}")
     todo = sample_annotations(ds, split, samples, seed, heading, ev.max_frames)
     scenes = {s: _SceneInfo(ds, s, gen.raster_cell) for s in sorted({x.scene for x in todo})}
-    norm = ds.normalizer
     encode = jax.jit(lambda st, f: gen.tok_stage.encode_tokens(st, {"features": f}, None)) if oracle else None
     gen_pos, feats, frames, seams = [], [], [], []
     timings = {}
@@ -270,7 +269,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         seams.append(result.segment_frames[1:])
         p, r, c, m = pad_motion(result.positions, result.rotations, result.contacts, ev.max_frames)
         f = motion_features(p, r, c, m)
-        feats.append(np.where(m[:, None], norm.normalize(f), 0.0).astype(np.float32))
+        feats.append(normalize_masked(ds.normalizer, f, m))
         frames.append(m)
         for key, v in result.timings.items():
             timings[key] = timings.get(key, 0.0) + v

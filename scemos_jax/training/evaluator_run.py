@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from scemos_jax import io
 from scemos_jax.config import ConfigError
-from scemos_jax.data.segments import SegmentLoader, segment_features, segment_index
+from scemos_jax.data.segments import SegmentLoader, normalize_masked, segment_features, segment_index
 from scemos_jax.features.cache import CacheError, find_text_cache
 from scemos_jax.models.evaluator import EvaluatorConfig
 from scemos_jax.training.evaluator_stage import EvaluatorStage, evaluator_context
@@ -137,10 +137,9 @@ class Evaluator:
     def embed_segments(self, segments: np.ndarray) -> np.ndarray:
         """Unit embeddings of ground-truth segments [N, >=3] (seq, start, end), cropped from their start."""
         out = []
-        norm = self.dataset.normalizer
         for a in range(0, len(segments), EMBED_BATCH):
             f, m = segment_features(self.dataset, segments[a : a + EMBED_BATCH], None, self.max_frames)
-            out.append(self.embed_motions(np.where(m[..., None], norm.normalize(f), 0.0).astype(np.float32), m))
+            out.append(self.embed_motions(normalize_masked(self.dataset.normalizer, f, m), m))
         return np.concatenate(out)
 
 
