@@ -177,7 +177,10 @@ def cmd_demo(args) -> int:
 
     from scemos_jax.demo import SIZES, run_demo
 
-    run_demo(args.out, dataclasses.replace(SIZES[args.size], seed=args.seed))
+    cfg = dataclasses.replace(SIZES[args.size], seed=args.seed)
+    if args.goal_weight is not None:
+        cfg = dataclasses.replace(cfg, goal_weight=args.goal_weight)
+    run_demo(args.out, cfg)
     return 0
 
 
@@ -318,6 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--size", default="demo", choices=("demo", "cpu"),
                    help="demo: `make demo` (~15 min); cpu: the CPU recipe (more rooms, ego view; ~2 h)")  # fmt: skip
+    q.add_argument("--goal-weight", type=float, default=None,
+                   help="weight of the planner's auxiliary goal loss (default: the size's; 0 = the paper's planner)")
     q.set_defaults(func=cmd_demo)
     return p
 

@@ -42,6 +42,7 @@ class DemoConfig:
     planner_steps: int = 300
     refiner_steps: int = 400
     evaluator_steps: int = 400
+    goal_weight: float = 0.0  # the planner's auxiliary goal loss (PlannerConfig.goal_weight; 0: the paper's)
     eval_samples: int = 0  # test annotations scored by the generation evaluation (0: all)
     prompts: int = 3
 
@@ -146,7 +147,8 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     features = [f"--config.features.image_encoder={image_encoder.id}", f"--config.features.view={cfg.view}"]
     stages = (
         ("tokenizer", train_tokenizer_main, cfg.tokenizer, [*d, f"--config.train.steps={cfg.tokenizer_steps}"]),
-        ("planner", train_planner_main, cfg.planner, [f"--config.train.steps={cfg.planner_steps}", *features]),
+        ("planner", train_planner_main, cfg.planner,
+         [f"--config.train.steps={cfg.planner_steps}", f"--config.model.goal_weight={cfg.goal_weight}", *features]),
         ("refiner", train_refiner_main, cfg.refiner, [*d, f"--config.train.steps={cfg.refiner_steps}"]),
     )
     for k, (name, fn, spec, overrides) in enumerate(stages):

@@ -247,7 +247,8 @@ def test_cfg_dropping_replaces_the_conditioning(conditioning):
     sampled = jax.jit(lambda p: m.apply({"params": p}, tk, t, mk, im, train=True, cond_key=key,
                                         rngs={"dropout": key}))(params)  # fmt: skip
     explicit = forward(m, params, tk, t, mk, im, dt, di)
-    np.testing.assert_allclose(np.asarray(sampled), np.asarray(explicit), atol=1e-6)
+    # (jitted against op-by-op: XLA's fusion reorders float sums, ~2e-6 here)
+    np.testing.assert_allclose(np.asarray(sampled), np.asarray(explicit), atol=1e-5)
     # drop rates: about cond + (1 - cond) * own
     rate = np.asarray(sample_drop_masks(cfg, jax.random.PRNGKey(0), 20000)[0]).mean()
     assert abs(rate - (0.3 + 0.7 * 0.3)) < 0.02
@@ -331,3 +332,44 @@ def test_prefix_tokens_are_kept_and_the_rest_continues_from_them():
     assert (other[:, 3:] != free[:, 3:]).any()  # what follows depends on the prefix
     with pytest.raises(ValueError, match="prefix_tokens must be"):
         generate(m, params, text, image, key, text_mask=mask, prefix_tokens=free)
+
+
+def test_goal_head_learns_from_the_view_and_ignores_rows_without_a_goal():
+    """With goal_weight > 0 the start token's output predicts a body-frame goal: trained on goals that are a
+    function of the image input, the error falls far below the spread of the goals; rows whose goal_mask is
+    False contribute nothing; the token logits and generation do not depend on the head."""
+    cfg = tiny(goal_weight=1.0, cond_drop_prob=0.0)
+    stage = PlannerStage(cfg, OptimConfig(lr=3e-3, warmup_steps=10, total_steps=300, weight_decay=0.0))
+    batch = random_planner_batch(cfg, 8, seed=2)
+    batch["goal"] = (3.0 * batch["image"][:, 0, :2]).astype(np.float32)  # metres, a function of the view
+    batch["goal_mask"] = np.arange(8) < 6
+    key = jax.random.PRNGKey(0)
+    state = stage.init_state(key, batch, None)
+    assert "goal_head" in state.params
+    metrics0 = stage.eval_step(state.params, batch)
+    # a row without a goal: its goal value does not change the loss
+    other = {**batch, "goal": batch["goal"].copy()}
+    other["goal"][7] += 100.0
+    assert float(stage.eval_step(state.params, other)["loss"]) == pytest.approx(float(metrics0["loss"]), abs=1e-6)
+    step = jax.jit(stage.train_step)
+    for _ in range(300):
+        state, _ = step(state, batch, key, None)
+    spread = float(np.mean(np.linalg.norm(batch["goal"][:6] - batch["goal"][:6].mean(0), axis=-1)))
+    final = stage.eval_step(state.params, batch)
+    assert float(final["goal_error_m"]) < 0.2 * spread < float(metrics0["goal_error_m"])
+    assert float(final["loss"]) == pytest.approx(float(final["token_loss"]) + float(final["goal_loss"]), rel=1e-5)
+    # the paper's planner (no head) gives the same logits from the same token parameters
+    plain = PlannerStage(tiny(cond_drop_prob=0.0))
+    no_head = {k: v for k, v in state.params.items() if k != "goal_head"}
+    inputs_, _, _, text, text_mask, image = stage._inputs(batch)
+    logits, goal = stage.model.apply({"params": state.params}, inputs_, text, text_mask, image, return_goal=True)
+    np.testing.assert_allclose(plain.model.apply({"params": no_head}, inputs_, text, text_mask, image), logits,
+                               atol=1e-5)  # fmt: skip
+    assert goal.shape == (8, 2)
+    plan = generate(stage.model, state.params, batch["text_tokens"], batch["image"], key,
+                    text_mask=batch["text_mask"], num_tokens=cfg.max_tokens)  # fmt: skip
+    assert plan.tokens.shape == (8, cfg.max_tokens)
+    with pytest.raises(ValueError, match="goal_weight"):
+        check_planner_batch(cfg, {k: v for k, v in batch.items() if k != "goal"})
+    with pytest.raises(ValueError, match="goal_weight"):
+        tiny(goal_weight=-1.0)

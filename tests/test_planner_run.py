@@ -161,6 +161,32 @@ def test_loader_batches(run):
         np.testing.assert_array_equal(a, b)
 
 
+def test_goal_labels_are_the_targets_in_the_body_frame(run):
+    """Each window's goal, turned back by its start heading and added to its start, is the footprint centre of
+    the object its annotation names; windows of annotations without a target have none."""
+    from scemos_jax.rotations import rotate_y
+
+    ds = run["ds"]
+    loader = _loader(run)
+    assert loader.has_goal.any()
+    for i in range(len(loader.windows)):
+        si, start = loader.windows[i, :2]
+        seq = ds.sequences[int(si)]
+        span = max(seq.texts, key=lambda t: min(t.end, start + 80) - max(t.start, start))
+        assert loader.has_goal[i] == (span.target is not None)
+        if span.target is None:
+            np.testing.assert_array_equal(loader.goals[i], 0.0)
+            continue
+        o = ds.scene_meta(seq.scene).object(span.target)
+        centre = (np.asarray(o.box_min) + np.asarray(o.box_max)) / 2
+        g = loader.goals[i]
+        world = rotate_y(np.array([g[0], 0.0, g[1]]), float(loader.starts[i, 2]))
+        np.testing.assert_allclose(world[[0, 2]] + loader.starts[i, :2], centre[[0, 2]], atol=1e-4)
+    batch = loader.batch(np.arange(BATCH))
+    np.testing.assert_array_equal(batch["goal"], loader.goals[:BATCH])
+    np.testing.assert_array_equal(batch["goal_mask"], loader.has_goal[:BATCH])
+
+
 def test_windows_without_text_are_left_out(run):
     ds = copy.copy(run["ds"])
     # the train sequences keep text on their first 30 frames only: windows starting at 40 or later have none

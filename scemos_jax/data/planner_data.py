@@ -76,6 +76,36 @@ def window_views(ds, views, windows: np.ndarray, starts: np.ndarray) -> tuple[np
     return rows, pose_channels(starts, view_xz, views.camera_yaw(rows))
 
 
+def window_goals(ds, windows: np.ndarray, starts: np.ndarray, length: int = WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """(goals [W, 2] float32, has_goal [W] bool): where the target object of each window's annotation lies in
+    the body frame of the window's start pose (metres; +z ahead, +x to the body's left, as the canonical token
+    frame), for the auxiliary goal loss of the planner (PlannerConfig.goal_weight).
+
+    A window's annotation is the one it overlaps most (the rule of ``window_index``); the goal is the centre
+    of its target's footprint. Windows whose annotation names no target (or is absent) get zeros and False."""
+    windows = np.asarray(windows, np.int64)
+    goals = np.zeros((len(windows), 3), np.float64)
+    has = np.zeros(len(windows), bool)
+    centres: dict[str, dict[str, np.ndarray]] = {}
+    for i, (si, start) in enumerate(windows[:, :2]):
+        seq = ds.sequences[int(si)]
+        best, best_overlap = None, 0
+        for t in seq.texts:
+            overlap = min(t.end, start + length) - max(t.start, start)
+            if overlap > best_overlap:
+                best, best_overlap = t, overlap
+        if best is None or best.target is None:
+            continue
+        if seq.scene not in centres:
+            centres[seq.scene] = {o.name: (np.asarray(o.box_min, np.float64) + np.asarray(o.box_max, np.float64)) / 2
+                                  for o in ds.scene_meta(seq.scene).objects}  # fmt: skip
+        c = centres[seq.scene][best.target]
+        goals[i] = (c[0] - starts[i, 0], 0.0, c[2] - starts[i, 1])
+        has[i] = True
+    body = rotate_y(goals, -np.asarray(starts[:, 2], np.float64))
+    return body[:, [0, 2]].astype(np.float32), has
+
+
 class PlannerLoader(WindowLoader):
     """Fixed-shape planner batches (scemos_jax/training/planner_stage.py) over the split's windows that have a
     text, in a seeded order, with the saveable position of :class:`~scemos_jax.data.windows.WindowLoader`.
@@ -100,6 +130,8 @@ class PlannerLoader(WindowLoader):
         scene        [B]            int32    index into Dataset.scene_ids
         text         [B]            int32    index into Dataset.texts (always >= 0 here)
         view         [B]            int32    row of ViewCache.features
+        goal         [B, 2]         float32  target's body-frame (x, z) at the window start (window_goals)
+        goal_mask    [B]            bool     True where the window's annotation names a target
         window       [B]            int32    row of window_index(ds, split, length, stride) (= of ``tokens``)
         mask         [B]            bool     False for padding rows (only in a last, partial batch)
 
@@ -153,6 +185,7 @@ class PlannerLoader(WindowLoader):
         self.text_cache, self.view_cache, self.text_input = text, views, text_input
         self.starts = window_starts(ds, self.windows)
         self.view_rows, self.pose = window_views(ds, views, self.windows, self.starts)
+        self.goals, self.has_goal = window_goals(ds, self.windows, self.starts, length)
 
     def batch(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """The batch of kept windows ``idx`` (indices into ``self.windows``), padded to the batch size."""
@@ -175,6 +208,8 @@ class PlannerLoader(WindowLoader):
             scene=self._scene_of_seq[w[:, 0]],
             text=tid.astype(np.int32),
             view=vrow.astype(np.int32),
+            goal=self.goals[idx_full],
+            goal_mask=self.has_goal[idx_full],
             window=self.rows[idx_full].astype(np.int32),
             mask=np.arange(self.batch_size) < valid,
         )

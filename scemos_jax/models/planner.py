@@ -47,6 +47,7 @@ CONDITIONINGS = ("prefix", "concat")
 TEXT_INPUTS = ("tokens", "pooled")
 UNCOND_MODES = ("all", "text", "image")
 _NEG = -1e9  # masked attention score; exp() underflows to exactly 0 in float32
+GOAL_SCALE_M = 4.0  # the goal head predicts the target's body-frame (x, z) in units of this many metres
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +71,10 @@ class PlannerConfig:
     cond_drop_prob: float = 0.1  # drop text and image together (trains the unconditional model)
     text_drop_prob: float = 0.0  # in addition, drop the text alone
     image_drop_prob: float = 0.0  # in addition, drop the image alone
+    # weight of the auxiliary goal loss (0: off, the paper's planner). With it, a linear head on the start
+    # token's output predicts where the annotation's target object lies in the body frame at the window start
+    # (training supervision only: the planner's inputs stay the text and the view; see GOAL_SCALE_M)
+    goal_weight: float = 0.0
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
@@ -82,6 +87,8 @@ class PlannerConfig:
             p = getattr(self, name)
             if not 0.0 <= p < 1.0:
                 raise ValueError(f"PlannerConfig.{name} must be in [0, 1), got {p}")
+        if self.goal_weight < 0:
+            raise ValueError(f"PlannerConfig.goal_weight must be >= 0, got {self.goal_weight}")
         for name in ("num_layers", "num_heads", "width", "mlp_ratio", "codebook_size", "max_tokens", "text_dim",
                      "image_dim", "image_patches", "max_text_tokens"):  # fmt: skip
             if getattr(self, name) < 1:
@@ -248,6 +255,8 @@ class MotionPlanner(nn.Module):
         ]
         self.ln_f = nn.LayerNorm(name="ln_f")
         self.head = nn.Dense(c.vocab_size, name="head")
+        if c.goal_weight > 0:
+            self.goal_head = nn.Dense(2, name="goal_head")
         self.drop = nn.Dropout(c.dropout)
 
     # -- conditioning
@@ -299,7 +308,7 @@ class MotionPlanner(nn.Module):
     # -- training / full forward
 
     def __call__(self, tokens_in, text, text_mask, image, *, train: bool = False, drop_text=None, drop_image=None,
-                 cond_key=None):  # fmt: skip
+                 cond_key=None, return_goal: bool = False):  # fmt: skip
         """Teacher-forced next-token logits.
 
         Args:
@@ -309,8 +318,11 @@ class MotionPlanner(nn.Module):
           drop_text, drop_image: explicit CFG drop masks [B] bool (override ``cond_key``).
           cond_key: when given (and no explicit masks), CFG drop masks are drawn from it with the config's
             probabilities (:func:`sample_drop_masks`).
+          return_goal: also return the goal head's prediction (needs ``goal_weight > 0``).
         Returns:
           logits [B, T, V] float32; position t predicts token t+1 of the input (the code after it, or END).
+          With ``return_goal``, ``(logits, goal)``: goal [B, 2], the target's body-frame (x, z) / GOAL_SCALE_M
+          predicted from the start token's output.
         """
         c = self.cfg
         b, t = tokens_in.shape
@@ -330,7 +342,12 @@ class MotionPlanner(nn.Module):
         mask = allowed[None] & key_valid[:, None, :]  # [B, n, n]
         for blk in self.blocks:
             x, _ = blk(x, mask, not train)
-        return self._head(x[:, lp:])
+        logits = self._head(x[:, lp:])
+        if not return_goal:
+            return logits
+        if c.goal_weight <= 0:
+            raise ValueError("MotionPlanner: return_goal needs PlannerConfig.goal_weight > 0 (no goal head)")
+        return logits, self.goal_head(self.ln_f(x[:, lp]))
 
     # -- KV-cached decoding
 

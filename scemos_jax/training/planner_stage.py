@@ -11,10 +11,14 @@ Batches (dicts of arrays, batch axis first; :func:`planner_batch_spec` gives the
     text_pooled  [B, Ct]       float32  the pooled sentence vector (text_input="pooled")
     image        [B, P, Ci]    float32  cached BEV patch features (P = 49 DINOv2 patches)
     mask         [B]           bool     False on padding rows (they contribute nothing)
+    goal         [B, 2]        float32  (only with model.goal_weight > 0) the target's body-frame (x, z) in
+    goal_mask    [B]           bool     metres at the window start, and where there is one
+                                        (scemos_jax.data.planner_data.window_goals)
 
 Other keys are ignored. The targets are the codes followed by END (:func:`~scemos_jax.models.planner.
-teacher_forcing`); the loss is the mean cross-entropy over the codes and END of valid rows. The context is
-unused (pass None).
+teacher_forcing`); the loss is the mean cross-entropy over the codes and END of valid rows, plus ``goal_weight``
+times the goal head's Huber loss (in units of GOAL_SCALE_M) over the rows with a goal.
+The context is unused (pass None).
 
 RNG: ``key`` is the run's base key; the step folds in ``state.step`` and derives the named streams "dropout"
 and "cond" (classifier-free-guidance drop masks) from it, so a resumed run draws the same numbers.
@@ -34,7 +38,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from scemos_jax.models.planner import MotionPlanner, PlannerConfig, check_text, planner_loss, teacher_forcing
+from scemos_jax.models.planner import (
+    GOAL_SCALE_M,
+    MotionPlanner,
+    PlannerConfig,
+    check_text,
+    planner_loss,
+    teacher_forcing,
+)
 from scemos_jax.training.state import TrainState
 
 STREAMS = {"dropout": 1, "cond": 2}  # named RNG streams, folded into the per-step key
@@ -105,15 +116,20 @@ def planner_batch_spec(cfg: PlannerConfig, batch_size: int, num_tokens: int | No
         spec["text_pooled"] = jax.ShapeDtypeStruct((b, cfg.text_dim), jnp.float32)
     spec["image"] = jax.ShapeDtypeStruct((b, cfg.image_patches, cfg.image_dim), jnp.float32)
     spec["mask"] = jax.ShapeDtypeStruct((b,), jnp.bool_)
+    if cfg.goal_weight > 0:
+        spec["goal"] = jax.ShapeDtypeStruct((b, 2), jnp.float32)
+        spec["goal_mask"] = jax.ShapeDtypeStruct((b,), jnp.bool_)
     return spec
 
 
 def check_planner_batch(cfg: PlannerConfig, batch: dict, where: str = "planner batch") -> None:
     """Raises ValueError naming ``where`` and the key when a batch does not match :func:`planner_batch_spec`."""
     need = ["tokens", "image"] + (["text_tokens", "text_mask"] if cfg.text_input == "tokens" else ["text_pooled"])
+    need += ["goal", "goal_mask"] if cfg.goal_weight > 0 else []
     missing = [k for k in need if k not in batch]
     if missing:
-        raise ValueError(f"{where}: missing {missing} (text_input={cfg.text_input!r}); has {sorted(batch)}")
+        raise ValueError(f"{where}: missing {missing} (text_input={cfg.text_input!r}, goal_weight="
+                         f"{cfg.goal_weight}); has {sorted(batch)}")  # fmt: skip
     tok = batch["tokens"]
     if tok.ndim != 2 or not 1 <= tok.shape[1] <= cfg.max_tokens:
         raise ValueError(f"{where}: 'tokens' must be [B, n] with 1 <= n <= {cfg.max_tokens}, got {tuple(tok.shape)}")
@@ -153,10 +169,32 @@ class PlannerStage:
         text, text_mask = batch_text(self.cfg, batch)
         return inputs, targets, weights, text, text_mask, jnp.asarray(batch["image"], jnp.float32)
 
+    @property
+    def _with_goal(self) -> bool:
+        return self.cfg.goal_weight > 0
+
+    def _loss(self, out, targets, weights, batch: dict):
+        """Token loss and metrics, plus the weighted goal loss when the model has a goal head."""
+        if not self._with_goal:
+            return planner_loss(out, targets, weights)
+        logits, goal = out
+        loss, metrics = planner_loss(logits, targets, weights)
+        gm = jnp.asarray(batch["goal_mask"], jnp.float32)
+        if "mask" in batch:
+            gm = gm * jnp.asarray(batch["mask"], jnp.float32)
+        true = jnp.asarray(batch["goal"], jnp.float32) / GOAL_SCALE_M
+        per = jnp.sum(optax.huber_loss(goal, true, delta=0.25), axis=-1)  # [B]
+        n = jnp.maximum(jnp.sum(gm), 1.0)
+        goal_loss = jnp.sum(per * gm) / n
+        err = jnp.sum(jnp.linalg.norm(goal - true, axis=-1) * gm) / n * GOAL_SCALE_M
+        total = loss + self.cfg.goal_weight * goal_loss
+        return total, {**metrics, "token_loss": loss, "loss": total, "goal_loss": goal_loss, "goal_error_m": err}
+
     def init_state(self, key: jax.Array, batch: dict, context: Any = None) -> TrainState:
         """Fresh parameters and optimiser state; ``batch`` only fixes the shapes."""
         inputs, _, _, text, text_mask, image = self._inputs(batch)
-        init = jax.jit(lambda k: self.model.init({"params": k}, inputs, text, text_mask, image))
+        init = jax.jit(lambda k: self.model.init({"params": k}, inputs, text, text_mask, image,
+                                                 return_goal=self._with_goal))  # fmt: skip
         params = init(key)["params"]
         return TrainState.create(params, self.optim.make())
 
@@ -168,11 +206,11 @@ class PlannerStage:
         cond_key = jax.random.fold_in(key, STREAMS["cond"])
 
         def loss_fn(params):
-            logits = self.model.apply(
+            out = self.model.apply(
                 {"params": params}, inputs, text, text_mask, image, train=True, cond_key=cond_key,
-                rngs={"dropout": dropout_key},
+                rngs={"dropout": dropout_key}, return_goal=self._with_goal,
             )  # fmt: skip
-            return planner_loss(logits, targets, weights)
+            return self._loss(out, targets, weights, batch)
 
         (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         # optax's Adam bias correction computes float ** int32, which strict dtype promotion (the tests'
@@ -189,8 +227,8 @@ class PlannerStage:
     def eval_step(self, params, batch: dict) -> dict:
         """Teacher-forced loss/accuracy without dropout or CFG dropping (jittable)."""
         inputs, targets, weights, text, text_mask, image = self._inputs(batch)
-        logits = self.model.apply({"params": params}, inputs, text, text_mask, image)
-        return planner_loss(logits, targets, weights)[1]
+        out = self.model.apply({"params": params}, inputs, text, text_mask, image, return_goal=self._with_goal)
+        return self._loss(out, targets, weights, batch)[1]
 
 
 def random_planner_batch(cfg: PlannerConfig, batch_size: int, seed: int = 0, text_len: int | None = None) -> dict:
@@ -201,7 +239,7 @@ def random_planner_batch(cfg: PlannerConfig, batch_size: int, seed: int = 0, tex
     for k, s in spec.items():
         if k == "tokens":
             out[k] = rng.integers(0, cfg.codebook_size, s.shape).astype(np.int32)
-        elif k in ("mask",):
+        elif k in ("mask", "goal_mask"):
             out[k] = np.ones(s.shape, bool)
         elif k == "text_mask":
             lengths = rng.integers(1, s.shape[1] + 1, s.shape[0])
