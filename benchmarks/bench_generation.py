@@ -64,7 +64,25 @@ def build(tmp: Path):
     return gen, ply, room.meta, params
 
 
+def _end_to_end(gen, ply, start, segments, repeats):
+    """(first call seconds, best total seconds, that run's per-stage timings)."""
+    t = time.perf_counter()
+    gen.generate(ply, "walk to the chair and sit down", start=start, segments=segments)
+    first = time.perf_counter() - t
+    runs = []
+    for r in range(repeats):
+        t = time.perf_counter()
+        result, _ = gen.generate(ply, "walk to the chair and sit down", start=start, segments=segments, seed=r)
+        runs.append((time.perf_counter() - t, result.timings))
+    total, timings = min(runs, key=lambda r: r[0])
+    return first, total, timings
+
+
 def main() -> None:
+    import os
+
+    from scemos_jax.generation import make_causal_decoder
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--segments", type=int, default=1)
@@ -72,23 +90,20 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         gen, ply, meta, params = build(Path(tmp))
         print(f"device: {jax.devices()[0].platform} x{jax.device_count()}; parameters: {params}")
-        x = (meta.floor_min[0] + meta.floor_max[0]) / 2
-        z = (meta.floor_min[1] + meta.floor_max[1]) / 2
-        t = time.perf_counter()
-        gen.generate(ply, "walk to the chair and sit down", start=(x, z, 0.0), segments=args.segments)
-        print(f"first call (compiles): {time.perf_counter() - t:.1f} s")
-        runs = []
-        for r in range(args.repeats):
-            t = time.perf_counter()
-            result, _ = gen.generate(ply, "walk to the chair and sit down", start=(x, z, 0.0), segments=args.segments,
-                                     seed=r)  # fmt: skip
-            runs.append((time.perf_counter() - t, result.timings))
-    total = min(r[0] for r in runs)
-    best = min(runs, key=lambda r: r[0])[1]
-    frames = 80 * args.segments
-    stages = ", ".join(f"{k} {v:.3f}" for k, v in best.items())
-    print(f"{frames} frames end to end: {total:.2f} s (best of {args.repeats}); per stage (s): {stages}")
-    print(f"per 80 frames: {total / args.segments:.2f} s")
+        print(f"load average before: {os.getloadavg()[0]:.2f}")
+        start = ((meta.floor_min[0] + meta.floor_max[0]) / 2, (meta.floor_min[1] + meta.floor_max[1]) / 2, 0.0)
+        frames = 80 * args.segments
+        results = {}
+        # before: the whole sequence re-decoded after each token; after: each token decoded once (streaming)
+        for name, streaming in (("re-decoding", False), ("streaming", True)):
+            gen._decode = make_causal_decoder(gen.tok_stage, streaming=streaming)
+            first, total, timings = _end_to_end(gen, ply, start, args.segments, args.repeats)
+            results[name] = total
+            stages = ", ".join(f"{k} {v:.3f}" for k, v in timings.items())
+            print(f"[{name}] first call (compiles): {first:.1f} s; {frames} frames end to end: {total:.3f} s (best "
+                  f"of {args.repeats}); per stage (s): {stages}")  # fmt: skip
+        print(f"end to end, re-decoding / streaming: {results['re-decoding'] / results['streaming']:.2f}x")
+        print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -1,13 +1,15 @@
 """Tokenizer training speed: jitted train steps per second (heightmap sampling inside the step included).
 
-    .venv/bin/python benchmarks/bench_tokenizer.py [--sizes paper,cpu,tiny] [--variant full] [--steps N]
+    .venv/bin/python benchmarks/bench_tokenizer.py [--sizes paper,cpu,tiny] [--variants A1,full,full:conv] [--steps N]
 
 Sizes are those of ``experiments/tokenizer/common.py``: ``paper`` (K = 1024 codes of dim 512, width 512,
 80 frames, batch 128), ``cpu`` (the README experiment: width 128, K = 256, batch 32) and ``tiny``. The batch is
 random normalised features with start poses inside a stack of 24 synthetic 8 x 6 m height rasters (2 cm cells,
 the size of the synthetic world's rooms), so the heightmap gathers touch realistic amounts of memory. The step is
 jitted once with state donation (as the training loop does); the first call (compile) is timed separately, then
-``--steps`` calls (default: 3 for paper, 20 otherwise) are timed after one warm-up call.
+``--steps`` calls (default: 3 for paper, 20 otherwise) are timed after one warm-up call. ``VARIANT:STEM``
+picks the scene encoder's stem (``patch``, the default, or ``conv``, the first design); every variant is timed
+in the same run and each one's step time is printed as a ratio to the first variant's (A1 by default).
 """
 
 from __future__ import annotations
@@ -54,7 +56,10 @@ def synthetic_inputs(cfg, batch_size: int, seed: int = 0):
 
 
 def bench(size: str, variant: str, steps: int) -> dict:
+    variant, _, stem = variant.partition(":")
     config = experiment_config(variant, size)
+    if stem:
+        config.model.scene_stem = stem
     cfg, optim = tokenizer_config(config), optim_config(config)
     bs = config.train.batch_size
     stack, norm, batch = synthetic_inputs(cfg, bs)
@@ -79,28 +84,37 @@ def bench(size: str, variant: str, steps: int) -> dict:
     dt = time.perf_counter() - t
     params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
     return {
-        "size": size, "variant": variant, "batch": bs, "width": cfg.width, "codes": cfg.codebook_size,
+        "size": size, "variant": variant + (f":{stem}" if stem else ""), "batch": bs, "width": cfg.width, "codes": cfg.codebook_size,
         "code_dim": cfg.code_dim, "params": params, "compile_s": compile_s, "steps": steps,
         "steps_per_s": steps / dt, "windows_per_s": steps * bs / dt, "loss": float(m["loss"]),
     }  # fmt: skip
 
 
 def main() -> None:
+    import os
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="paper,cpu,tiny")
-    ap.add_argument("--variant", default="full", help="full (ours), A1, A2a, A2b, A4a, A4b")
+    ap.add_argument("--variants", default="A1,full,full:conv", help="A1, full (ours), A2a, A2b, A4a, A4b [:STEM]")
     ap.add_argument("--steps", type=int, default=None)
     args = ap.parse_args()
     dev = jax.devices()[0]
-    print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s), jax {jax.__version__}")
+    print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s), jax {jax.__version__}; "
+          f"load average {os.getloadavg()[0]:.2f}")  # fmt: skip
     for size in args.sizes.split(","):
         steps = args.steps or (3 if size == "paper" else 20)
-        r = bench(size, args.variant, steps)
-        print(
-            f"{r['size']:>6} {r['variant']}: batch {r['batch']}, width {r['width']}, K={r['codes']} x {r['code_dim']}, "
-            f"{r['params'] / 1e6:.2f} M params | compile {r['compile_s']:.1f} s | {r['steps_per_s']:.3f} steps/s "
-            f"({r['windows_per_s']:.0f} windows/s, {r['steps']} steps timed)"
-        )
+        base = None
+        for variant in args.variants.split(","):
+            r = bench(size, variant, steps)
+            step_s = 1.0 / r["steps_per_s"]
+            base = base or step_s
+            print(
+                f"{r['size']:>6} {r['variant']}: batch {r['batch']}, width {r['width']}, K={r['codes']} x "
+                f"{r['code_dim']}, {r['params'] / 1e6:.2f} M params | compile {r['compile_s']:.1f} s | {step_s:.3f} "
+                f"s/step ({r['windows_per_s']:.0f} windows/s, {r['steps']} steps timed) | {step_s / base:.2f} x the "
+                f"first variant", flush=True,
+            )  # fmt: skip
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

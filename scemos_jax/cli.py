@@ -164,6 +164,10 @@ def cmd_eval_generation(args) -> int:
 
 def cmd_generate(args) -> int:
     from scemos_jax.generation import generate_main
+    from scemos_jax.xla_cache import enable_compile_cache
+
+    if not args.no_compile_cache:
+        enable_compile_cache(args.compile_cache)
 
     return generate_main(
         args.run, args.scene, args.text, args.out, start=args.start, segments=args.segments, seed=args.seed,
@@ -314,6 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--text-encoder", type=Path, default=None, help="the T5 ONNX file the run was trained with")
     q.add_argument("--tokenizer", type=Path, default=None)
     q.add_argument("--out", type=Path, required=True)
+    q.add_argument("--compile-cache", type=Path, default=None,
+                   help="JAX's persistent compilation cache, so that the next call does not compile again (default:"
+                        " $SCEMOS_COMPILE_CACHE or ~/.cache/scemos_jax/xla)")  # fmt: skip
+    q.add_argument("--no-compile-cache", action="store_true", help="compile afresh, cache nothing")
     q.set_defaults(func=cmd_generate)
 
     q = sub.add_parser("demo", help="the main job end to end on the built-in synthetic world")

@@ -7,8 +7,8 @@ For each 80-frame segment:
    paper, or temperature/top-k sampling; classifier-free guidance scale);
 3. decode the tokens *causally*, token by token: token i's heightmap is sampled where the body stands at the
    last frame of token i-1, decoded from the tokens so far (token 0: at the segment's start). This runs as one
-   jitted ``lax.fori_loop`` on the device; the decoder's causality guarantees that frames already decoded do
-   not change when a later heightmap is added;
+   jitted ``lax.scan`` on the device that decodes each token once, carrying the decoder's convolution states
+   (the decoder is causal, so frames already decoded never change when a later heightmap is added);
 4. refine the root trajectory with the refiner (it predicts the root from the local joint features);
 5. continue with the next segment, with a fresh view: its window starts where the last ``overlap`` tokens of
    this one begin and its plan is forced to start with those tokens, so the decoder continues the same body
@@ -33,7 +33,7 @@ import numpy as np
 
 from scemos_jax import motion
 from scemos_jax import rotations as R
-from scemos_jax.models.tokenizer import denormalize, sample_scene_cue, token_cue_points
+from scemos_jax.models.tokenizer import decoder_stream_state, denormalize, sample_scene_cue, token_cue_points
 
 DEFAULT_OVERLAP = 4  # tokens (16 frames) a segment shares with the one before it
 # The refiner replaces only the ground-plane motion of the root by default: replacing the pelvis height too undoes
@@ -49,26 +49,31 @@ class GenerationError(ValueError):
 # ------------------------------------------------------------------------------------------ causal decoding
 
 
-def make_causal_decoder(stage):
+def make_causal_decoder(stage, *, streaming: bool = True):
     """A jitted ``decode(state, indices [B, n], start [B, 3], scene [B], context) -> (features [B, N, D]
-    normalised, cue_xz [B, n, 2], cue_heading [B, n])`` that re-samples each token's scene cue where the
-    decoded body stands at the last frame of the previous token. Compiles once per shape."""
+    normalised, cue_xz [B, n, 2], cue_heading [B, n])`` that samples each token's scene cue where the decoded
+    body stands at the last frame of the previous token. Compiles once per shape.
+
+    ``streaming=True`` decodes each token once, as the next chunk of a stream (the decoder's cached convolution
+    states, ``TokenizerStage.decode_stream``), carrying the integrated root path; ``streaming=False`` is the
+    reference: the whole sequence re-decoded after each token (n decodes). Both give the same frames and cue
+    points (tests/test_generation_decode.py)."""
     cfg = stage.cfg
     n, down = cfg.num_tokens, cfg.frames_per_token
 
-    def decode(state, indices, start, scene, context):
+    def cues_of(context, scene, xz, heading):
+        return sample_scene_cue(cfg, context, scene, xz, heading)
+
+    def redecode(state, indices, start, scene, context):
         b = indices.shape[0]
         xz = jnp.zeros((b, n, 2), jnp.float32).at[:, 0].set(start[:, :2])
         heading = jnp.zeros((b, n), jnp.float32).at[:, 0].set(start[:, 2])
         if cfg.scene == "none":
             return stage.decode_tokens(state, indices, None), xz, heading
 
-        def cues_of(xz, heading):
-            return sample_scene_cue(cfg, context, scene, xz, heading)
-
         def body(i, carry):
             xz, heading = carry
-            feats = stage.decode_tokens(state, indices, cues_of(xz, heading))
+            feats = stage.decode_tokens(state, indices, cues_of(context, scene, xz, heading))
             raw = denormalize(feats, context["norm_mean"], context["norm_std"])
             pxz, ph = token_cue_points(raw, start, down)  # entry i+1: last frame of token i, already final
             nxt = jax.lax.dynamic_slice_in_dim(pxz, i + 1, 1, axis=1)
@@ -78,9 +83,34 @@ def make_causal_decoder(stage):
             return xz, heading
 
         xz, heading = jax.lax.fori_loop(0, n - 1, body, (xz, heading))
-        return stage.decode_tokens(state, indices, cues_of(xz, heading)), xz, heading
+        return stage.decode_tokens(state, indices, cues_of(context, scene, xz, heading)), xz, heading
 
-    return jax.jit(decode)
+    def stream(state, indices, start, scene, context):
+        b = indices.shape[0]
+        if cfg.scene == "none":
+            return redecode(state, indices, start, scene, context)
+        first = (jnp.arange(down) > 0).astype(jnp.float32)[None, :, None]  # frame 0's velocity is not integrated
+
+        def body(carry, i):
+            states, path, xz, heading = carry  # path: window-frame root (x, z) at the last decoded frame
+            cue = cues_of(context, scene, xz[:, None], heading[:, None])
+            tok = jax.lax.dynamic_slice_in_dim(indices, i, 1, axis=1)
+            feats, states = stage.decode_stream(state, tok, cue, states)  # [B, down, D]
+            raw = denormalize(feats, context["norm_mean"], context["norm_std"])
+            vel = raw[..., motion.ROOT][..., jnp.asarray([0, 2])]  # [B, down, 2] ground-plane root velocity
+            path = path + jnp.sum(vel * jnp.where(i == 0, first, 1.0), axis=1)
+            last = jnp.stack([path[:, 0], raw[:, -1, motion.ROOT.start + 1], path[:, 1]], axis=-1)
+            world = motion.window_to_world(last, start)  # [B, 3]
+            h = motion.heading_of_rot6d(raw[:, -1, motion.ROT.start : motion.ROT.start + 6]) + start[:, 2]
+            nxt = (states, path, world[:, jnp.asarray([0, 2])], jnp.arctan2(jnp.sin(h), jnp.cos(h)))
+            return nxt, (feats, xz, heading)
+
+        init = (decoder_stream_state(cfg, b), jnp.zeros((b, 2), jnp.float32), start[:, :2], start[:, 2])
+        _, (feats, xz, heading) = jax.lax.scan(body, init, jnp.arange(n))
+        feats = jnp.moveaxis(feats, 0, 1).reshape(b, n * down, -1)
+        return feats, jnp.moveaxis(xz, 0, 1), jnp.moveaxis(heading, 0, 1)
+
+    return jax.jit(stream if streaming else redecode)
 
 
 # The image encoders that ship with the package, by the start of their id: what make_image_encoder takes

@@ -238,3 +238,28 @@ def test_segments_continue_the_pose_without_a_seam(gen, run):
     cold_seam, _ = jumps(0)
     assert seam < 3 * ordinary + 0.01, (seam, ordinary)
     assert seam < cold_seam, (seam, cold_seam)
+
+
+def test_a_second_generate_loads_its_programs_from_the_compile_cache(run, tmp_path):
+    """`scemos generate --compile-cache DIR` twice, in two processes: the first fills the cache, the second
+    finds every program there and writes no new one (and gives the same motion)."""
+    import os
+    import subprocess
+    import sys
+
+    run_dir, ds = run
+    cache = tmp_path / "xla"
+
+    def call(out):
+        cmd = [sys.executable, "-m", "scemos_jax.cli", "generate", "--run", str(run_dir), "--scene", ds.scene_ids[-1],
+               "--text", "walk to the chair", "--out", str(tmp_path / out), "--compile-cache", str(cache)]  # fmt: skip
+        env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+        assert res.returncode == 0, res.stderr[-2000:]
+        return sorted(p.name for p in cache.rglob("*") if p.is_file())
+
+    first = call("a")
+    assert len(first) >= 3  # planner decode, causal tokenizer decode, refiner (at least)
+    assert call("b") == first
+    with np.load(tmp_path / "a" / "motion.npz") as a, np.load(tmp_path / "b" / "motion.npz") as b:
+        np.testing.assert_array_equal(a["positions"], b["positions"])

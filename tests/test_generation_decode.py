@@ -69,3 +69,24 @@ def test_scene_change_ahead_changes_no_earlier_frame(setup):
     np.testing.assert_array_equal(a[: 4 * i], b[: 4 * i])  # no frame before token i changes
     np.testing.assert_array_equal(np.asarray(xz_a[0, : i + 1]), np.asarray(xz_b[0, : i + 1]))
     assert np.abs(a[4 * i :] - b[4 * i :]).max() > 1e-4  # the change ahead does reach the later frames
+
+
+def test_streamed_decode_equals_full_redecoding(setup):
+    """Each token decoded once (cached convolution states) gives, token for token and frame for frame, what
+    re-decoding the whole sequence after each token gives -- on uneven ground, where the cues matter."""
+    stage, state, flat, _, _ = setup
+    rng = np.random.default_rng(5)
+    ground = flat + np.cumsum(np.cumsum(rng.normal(0, 0.002, flat.shape), 0), 1)  # smooth random terrain
+    ctx = stage.make_context(rasters=_raster(ground - ground[160, 160]))
+    idx = jax.random.randint(jax.random.key(7), (2, 20), 0, 32)
+    start = jnp.asarray([[0.3, -0.2, 0.4], [-1.0, 0.5, -2.0]], jnp.float32)
+    scene = jnp.zeros((2,), jnp.int32)
+    f_s, xz_s, h_s = make_causal_decoder(stage)(state, idx, start, scene, ctx)
+    f_r, xz_r, h_r = make_causal_decoder(stage, streaming=False)(state, idx, start, scene, ctx)
+    assert f_s.shape == f_r.shape == (2, 80, f_r.shape[-1])
+    np.testing.assert_allclose(np.asarray(xz_s), np.asarray(xz_r), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(h_s), np.asarray(h_r), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(f_s), np.asarray(f_r), atol=1e-4, rtol=1e-5)
+    # the terrain is felt: the same tokens on flat ground decode to other frames
+    f_flat, _, _ = make_causal_decoder(stage)(state, idx, start, scene, stage.make_context(rasters=_raster(flat)))
+    assert np.abs(np.asarray(f_flat) - np.asarray(f_s)).max() > 1e-3

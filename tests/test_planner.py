@@ -373,3 +373,28 @@ def test_goal_head_learns_from_the_view_and_ignores_rows_without_a_goal():
         check_planner_batch(cfg, {k: v for k, v in batch.items() if k != "goal"})
     with pytest.raises(ValueError, match="goal_weight"):
         tiny(goal_weight=-1.0)
+
+
+@pytest.mark.parametrize("conditioning", ["prefix", "concat"])
+def test_bfloat16_computation_matches_float32(conditioning):
+    """dtype="bfloat16" computes the dense layers in bfloat16 on the same float32 parameters: the teacher-forced
+    log-probabilities stay within 0.05 nats of float32's (bfloat16 keeps 8 bits of mantissa; measured ~0.01),
+    the logits are float32, the KV-cached decoder runs, and a training step is finite."""
+    f32 = tiny(conditioning=conditioning)
+    bf16 = tiny(conditioning=conditioning, dtype="bfloat16")
+    text, mask, image = inputs(f32)
+    toks = jnp.asarray(np.random.default_rng(0).integers(0, 16, (B, 5)), jnp.int32)
+    tin = jnp.concatenate([jnp.full((B, 1), f32.start_id, jnp.int32), toks], axis=1)
+    params = MotionPlanner(f32).init(jax.random.PRNGKey(0), tin, text, mask, image)["params"]
+    lp32 = jax.nn.log_softmax(MotionPlanner(f32).apply({"params": params}, tin, text, mask, image))
+    out16 = MotionPlanner(bf16).apply({"params": params}, tin, text, mask, image)
+    assert out16.dtype == jnp.float32
+    assert float(jnp.abs(jax.nn.log_softmax(out16) - lp32).max()) < 0.05
+    plan = generate(MotionPlanner(bf16), params, text, image, jax.random.PRNGKey(1), text_mask=mask,
+                    guidance_scale=2.0)  # fmt: skip
+    assert plan.tokens.shape == (B, bf16.max_tokens)
+    stage = PlannerStage(bf16, OptimConfig(lr=1e-3, warmup_steps=1, total_steps=10))
+    batch = random_planner_batch(bf16, 4, seed=3)
+    state = stage.init_state(jax.random.PRNGKey(0), batch)
+    state, metrics = jax.jit(stage.train_step)(state, batch, jax.random.PRNGKey(2), None)
+    assert np.isfinite(float(metrics["loss"])) and jax.tree.leaves(state.params)[0].dtype == jnp.float32

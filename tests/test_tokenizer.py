@@ -15,6 +15,7 @@ from scemos_jax.models.tokenizer import (
     ABLATIONS,
     MotionTokenizer,
     TokenizerConfig,
+    decoder_stream_state,
     token_cue_frames,
     token_cue_points,
     tokenizer_loss,
@@ -92,6 +93,29 @@ def test_tokenize_then_decode_indices_is_the_evaluation_forward():
     assert idx.shape == (B, 20) and idx.dtype == jnp.int32
     np.testing.assert_array_equal(np.asarray(idx), np.asarray(aux["indices"]))
     np.testing.assert_allclose(np.asarray(dec), np.asarray(full), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", sorted(ABLATIONS))
+def test_streamed_decoding_equals_the_whole_sequence(name):
+    """Decoding token by token with the cached convolution states (each token once) gives the frames of the
+    whole-sequence decode, for every ablation's decoder; so do uneven chunks (3, 1, 16 tokens)."""
+    cfg = TokenizerConfig.ablation(name, **TINY)
+    model = MotionTokenizer(cfg)
+    x, h = features(cfg), cues(cfg)
+    variables = fast_init(model, x, h)
+    idx = jnp.asarray(np.random.default_rng(3).integers(0, cfg.codebook_size, (B, cfg.num_tokens)), jnp.int32)
+    full = model.apply(variables, idx, h, method=MotionTokenizer.decode_indices)
+    step = jax.jit(lambda v, i, c, s: model.apply(v, i, c, s, method=MotionTokenizer.decode_stream))
+    fpt = cfg.frames_per_token
+    for chunks in ([1] * cfg.num_tokens, [3, 1, 16]):
+        states, out, a = decoder_stream_state(cfg, B), [], 0
+        for m in chunks:
+            cue = None if h is None else h[:, a : a + m]
+            frames, states = step(variables, idx[:, a : a + m], cue, states)
+            assert frames.shape == (B, m * fpt, cfg.feature_dim)
+            out.append(frames)
+            a += m
+        np.testing.assert_allclose(np.asarray(jnp.concatenate(out, axis=1)), np.asarray(full), atol=2e-5, rtol=1e-5)
 
 
 def test_ablation_settings_follow_the_paper():

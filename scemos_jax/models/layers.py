@@ -3,6 +3,12 @@
 All layers take ``x [B, T, C]`` (time on axis -2, channels last). A *causal* layer's output at frame t depends
 only on inputs at frames <= t: its convolutions pad on the left only. ``dtype`` is the computation dtype
 (parameters stay float32); inputs are cast to it.
+
+Streaming: the causal layers also run on a chunk of new frames at a time, given a ``state`` -- the last
+``(k - 1) * dilation`` inputs of each causal convolution (zeros before the first chunk, which is exactly the
+left zero padding of the whole-sequence call). They then return ``(output, new_state)``; chunk by chunk, the
+outputs equal the whole-sequence call's (tests/test_tokenizer.py). ``state`` is a tuple with one array per
+causal convolution, in call order; :func:`conv_state_shape` gives each one's shape.
 """
 
 from __future__ import annotations
@@ -48,8 +54,16 @@ class Conv1D(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x):  # [B, T, C] -> [B, T, features]
+    def __call__(self, x, state=None):  # [B, T, C] -> [B, T, features]
+        """With ``state`` ([B, (k - 1) * dilation, C], causal only): returns (output, new state)."""
         pad = (self.kernel_size - 1) * self.dilation
+        if state is not None:
+            if not self.causal:
+                raise ValueError("Conv1D: only a causal convolution streams (state given to a non-causal one)")
+            xin = jnp.concatenate([state.astype(self.dtype), x.astype(self.dtype)], axis=-2)
+            conv = nn.Conv(self.features, (self.kernel_size,), kernel_dilation=(self.dilation,), padding="VALID",
+                           dtype=self.dtype)  # fmt: skip
+            return conv(xin), xin[..., xin.shape[-2] - pad :, :]
         if self.causal:
             padding = ((pad, 0),)
         else:
@@ -81,14 +95,16 @@ class ResBlock1D(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x, train: bool = False):  # [B, T, width] -> [B, T, width]
+    def __call__(self, x, train: bool = False, state=None):  # [B, T, width] -> [B, T, width]
+        """With ``state`` (causal blocks; the dilated convolution's): returns (output, new state)."""
         x = x.astype(self.dtype)
         h = nn.silu(LayerNorm(dtype=self.dtype)(x))
-        h = Conv1D(self.width, self.kernel_size, self.dilation, self.causal, self.dtype)(h)
+        conv = Conv1D(self.width, self.kernel_size, self.dilation, self.causal, self.dtype)
+        h, new_state = (conv(h), None) if state is None else conv(h, state)
         h = nn.silu(LayerNorm(dtype=self.dtype)(h))
         h = nn.Dropout(self.dropout, deterministic=not train)(h)
         h = Conv1D(self.width, 1, dtype=self.dtype)(h)
-        return x + h
+        return x + h if state is None else (x + h, new_state)
 
 
 class Downsample1D(nn.Module):
@@ -118,6 +134,13 @@ class CausalUpsample1D(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, state=None):
+        """With ``state`` (its convolution's, at the output rate): returns (output, new state)."""
         x = jnp.repeat(x, 2, axis=-2)
-        return CausalConv1D(self.features, self.kernel_size, dtype=self.dtype)(x)
+        conv = CausalConv1D(self.features, self.kernel_size, dtype=self.dtype)
+        return conv(x) if state is None else conv(x, state)
+
+
+def conv_state_shape(batch: int, channels: int, kernel_size: int = 3, dilation: int = 1) -> tuple[int, int, int]:
+    """Shape of a causal convolution's streaming state: its last ``(k - 1) * dilation`` input frames."""
+    return (batch, (kernel_size - 1) * dilation, channels)

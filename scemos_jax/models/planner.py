@@ -43,6 +43,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from scemos_jax.models.layers import LayerNorm
+
 CONDITIONINGS = ("prefix", "concat")
 TEXT_INPUTS = ("tokens", "pooled")
 UNCOND_MODES = ("all", "text", "image")
@@ -75,6 +77,9 @@ class PlannerConfig:
     # token's output predicts where the annotation's target object lies in the body frame at the window start
     # (training supervision only: the planner's inputs stay the text and the view; see GOAL_SCALE_M)
     goal_weight: float = 0.0
+    # computation dtype of the dense layers ("bfloat16" on accelerators); parameters, the residual stream, the
+    # softmax and the logits stay float32
+    dtype: str = "float32"
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
@@ -87,6 +92,8 @@ class PlannerConfig:
             p = getattr(self, name)
             if not 0.0 <= p < 1.0:
                 raise ValueError(f"PlannerConfig.{name} must be in [0, 1), got {p}")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"PlannerConfig.dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
         if self.goal_weight < 0:
             raise ValueError(f"PlannerConfig.goal_weight must be >= 0, got {self.goal_weight}")
         for name in ("num_layers", "num_heads", "width", "mlp_ratio", "codebook_size", "max_tokens", "text_dim",
@@ -160,9 +167,10 @@ def sample_drop_masks(cfg: PlannerConfig, key: jax.Array, batch: int) -> tuple[j
 
 
 def _attention_weights(q, k, mask):
-    """Softmax attention weights [B, H, Lq, Lk] of q [B, Lq, H, D], k [B, Lk, H, D]; mask [B, Lq, Lk] bool."""
+    """Softmax attention weights [B, H, Lq, Lk] (float32) of q [B, Lq, H, D], k [B, Lk, H, D]; mask
+    [B, Lq, Lk] bool."""
     scale = 1.0 / np.sqrt(q.shape[-1])
-    s = jnp.einsum("bqhd,bkhd->bhqk", q, k) * scale
+    s = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) * scale
     s = jnp.where(mask[:, None], s, _NEG)
     return jax.nn.softmax(s, axis=-1)
 
@@ -171,11 +179,12 @@ class SelfAttention(nn.Module):
     num_heads: int
     width: int
     dropout: float = 0.0
+    dtype: Any = jnp.float32
 
     def setup(self):
         head = self.width // self.num_heads
-        self.qkv = nn.DenseGeneral((3, self.num_heads, head), name="qkv")
-        self.out = nn.DenseGeneral(self.width, axis=(-2, -1), name="out")
+        self.qkv = nn.DenseGeneral((3, self.num_heads, head), dtype=self.dtype, name="qkv")
+        self.out = nn.DenseGeneral(self.width, axis=(-2, -1), dtype=self.dtype, name="out")
         self.drop = nn.Dropout(self.dropout)
 
     def __call__(self, x, mask, deterministic: bool, cache=None):
@@ -189,7 +198,7 @@ class SelfAttention(nn.Module):
             k = jax.lax.dynamic_update_slice_in_dim(ck, k, index, axis=1)
             v = jax.lax.dynamic_update_slice_in_dim(cv, v, index, axis=1)
         w = _attention_weights(q, k, mask)
-        w = self.drop(w, deterministic=deterministic)
+        w = self.drop(w, deterministic=deterministic).astype(v.dtype)
         o = jnp.einsum("bhqk,bkhd->bqhd", w, v)
         return self.out(o), (k, v)
 
@@ -199,20 +208,22 @@ class Block(nn.Module):
     width: int
     mlp_ratio: int
     dropout: float
+    dtype: Any = jnp.float32
 
     def setup(self):
-        self.ln1 = nn.LayerNorm(name="ln1")
-        self.attn = SelfAttention(self.num_heads, self.width, self.dropout, name="attn")
-        self.ln2 = nn.LayerNorm(name="ln2")
-        self.fc1 = nn.Dense(self.width * self.mlp_ratio, name="fc1")
-        self.fc2 = nn.Dense(self.width, name="fc2")
+        self.ln1 = LayerNorm(dtype=self.dtype, name="ln1")
+        self.attn = SelfAttention(self.num_heads, self.width, self.dropout, self.dtype, name="attn")
+        self.ln2 = LayerNorm(dtype=self.dtype, name="ln2")
+        self.fc1 = nn.Dense(self.width * self.mlp_ratio, dtype=self.dtype, name="fc1")
+        self.fc2 = nn.Dense(self.width, dtype=self.dtype, name="fc2")
         self.drop = nn.Dropout(self.dropout)
 
     def __call__(self, x, mask, deterministic: bool, cache=None):
+        """x [B, L, W] float32 (the residual stream stays float32; the layers compute in ``dtype``)."""
         a, kv = self.attn(self.ln1(x), mask, deterministic, cache)
-        x = x + self.drop(a, deterministic=deterministic)
+        x = x + self.drop(a, deterministic=deterministic).astype(jnp.float32)
         h = self.fc2(nn.gelu(self.fc1(self.ln2(x))))
-        return x + self.drop(h, deterministic=deterministic), kv
+        return x + self.drop(h, deterministic=deterministic).astype(jnp.float32), kv
 
 
 # ------------------------------------------------------------------------------------------------------ model
@@ -250,11 +261,12 @@ class MotionPlanner(nn.Module):
             self.text_pos = self.param("text_pos", init, (n_text, c.width))
             self.image_pos = self.param("image_pos", init, (c.image_patches, c.width))
             self.type_embed = self.param("type_embed", init, (3, c.width))  # text, image, motion token
+        dt = jnp.dtype(c.dtype)
         self.blocks = [
-            Block(c.num_heads, c.width, c.mlp_ratio, c.dropout, name=f"block{i}") for i in range(c.num_layers)
+            Block(c.num_heads, c.width, c.mlp_ratio, c.dropout, dt, name=f"block{i}") for i in range(c.num_layers)
         ]
-        self.ln_f = nn.LayerNorm(name="ln_f")
-        self.head = nn.Dense(c.vocab_size, name="head")
+        self.ln_f = LayerNorm(dtype=dt, name="ln_f")
+        self.head = nn.Dense(c.vocab_size, dtype=dt, name="head")
         if c.goal_weight > 0:
             self.goal_head = nn.Dense(2, name="goal_head")
         self.drop = nn.Dropout(c.dropout)
@@ -303,7 +315,7 @@ class MotionPlanner(nn.Module):
         return x
 
     def _head(self, x):
-        return self.head(self.ln_f(x))
+        return self.head(self.ln_f(x)).astype(jnp.float32)
 
     # -- training / full forward
 
@@ -347,7 +359,7 @@ class MotionPlanner(nn.Module):
             return logits
         if c.goal_weight <= 0:
             raise ValueError("MotionPlanner: return_goal needs PlannerConfig.goal_weight > 0 (no goal head)")
-        return logits, self.goal_head(self.ln_f(x[:, lp]))
+        return logits, self.goal_head(self.ln_f(x[:, lp]).astype(jnp.float32))
 
     # -- KV-cached decoding
 
@@ -500,7 +512,7 @@ def _planner_decode(model, variables, text, text_mask, image, key, scale, temper
     prefix_kv = model.apply(variables, cond, method=MotionPlanner.prefill)
     rows = image.shape[0]
     head = cfg.width // cfg.num_heads
-    empty = jnp.zeros((rows, num_tokens, cfg.num_heads, head), jnp.float32)
+    empty = jnp.zeros((rows, num_tokens, cfg.num_heads, head), jnp.dtype(cfg.dtype))
     cache = tuple((jnp.concatenate([k, empty], axis=1), jnp.concatenate([v, empty], axis=1)) for k, v in prefix_kv)
 
     banned = np.zeros((cfg.vocab_size,), bool)

@@ -42,11 +42,20 @@ import math
 from typing import Any
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from scemos_jax import motion
-from scemos_jax.models.layers import CausalConv1D, CausalUpsample1D, Conv1D, Downsample1D, LayerNorm, ResBlock1D
+from scemos_jax.models.layers import (
+    CausalConv1D,
+    CausalUpsample1D,
+    Conv1D,
+    Downsample1D,
+    LayerNorm,
+    ResBlock1D,
+    conv_state_shape,
+)
 from scemos_jax.models.quantizer import VectorQuantizer
 from scemos_jax.rotations import xp_of
 from scemos_jax.scene.heightmap import sample_heightmaps
@@ -54,6 +63,7 @@ from scemos_jax.scene.occupancy import sample_occupancy
 
 SCENES = ("heightmap", "none", "voxel")
 FUSIONS = ("concat", "film", "xattn")
+SCENE_STEMS = ("patch", "conv")
 LOSS_GROUPS = {
     "root": motion.ROOT,
     "rot": motion.ROT,
@@ -88,7 +98,10 @@ class TokenizerConfig:
     voxel_layers: int = 16  # A3: height layers
     voxel_height: float = 2.0  # A3: world height covered by the layers, metres
     fusion: str = "concat"  # "concat" (paper) | "film" (A4a) | "xattn" (A4b)
-    scene_channels: int = 32  # base channels of the scene CNN
+    scene_channels: int = 32  # base channels of the scene encoder (its 4 x 4 map has 4 x as many)
+    # the scene encoder's first stage (SceneEncoder): "patch" (4 x 4 patches, dense embedding) or "conv" (the
+    # first design, 3x3 convolutions from the full resolution down; runs saved before this field read "conv")
+    scene_stem: str = "patch"
     scene_dim: int = 128  # per-token scene feature size
     attn_heads: int = 4  # A4b
     dropout: float = 0.0
@@ -133,6 +146,8 @@ class TokenizerConfig:
             bad(f"scene must be one of {SCENES}, got {self.scene!r}")
         if self.fusion not in FUSIONS:
             bad(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
+        if self.scene_stem not in SCENE_STEMS:
+            bad(f"scene_stem must be one of {SCENE_STEMS}, got {self.scene_stem!r}")
         if self.down < 0 or self.window < 1 or self.window % (2**self.down):
             bad(f"window {self.window} must be a positive multiple of 2**down = {2**self.down}")
         for name in ("feature_dim", "width", "codebook_size", "code_dim", "scene_channels", "scene_dim"):
@@ -197,40 +212,65 @@ class MotionEncoder(nn.Module):
 
 
 class SceneEncoder(nn.Module):
-    """Per-cue 2D CNN: cues [M, g, g, C] -> (vector [M, out_dim], spatial features [M, 16, C'] of its 4 x 4 map).
+    """Per-cue encoder: cues [M, g, g, C] -> (vector [M, out_dim], spatial features [M, 16, C'] of a 4 x 4 map).
 
-    A stem convolution, then stride-2 3x3 convolutions (LayerNorm, SiLU) until the map is 4 x 4; the vector is a
-    dense layer over the flattened map (keeps where things are: ahead / behind / left / right)."""
+    ``stem="patch"`` (default): the cue is cut into a 4 x 4 grid of (g/4) x (g/4) patches; each patch is
+    embedded by a dense layer (lossless: (g/4)^2 C heights into 4 x channels features) and a per-patch MLP
+    (LayerNorm, SiLU); no work at the full g x g resolution. ``stem="conv"``: the first design -- a 3x3 stem
+    convolution at full resolution, then stride-2 3x3 convolutions (LayerNorm, SiLU) until the map is 4 x 4
+    (32 x 32 cues: 31 GMAC per 2,560 cues at 32 channels against ~1.7 for the patch stem). Either way the
+    vector is a dense layer over the flattened 4 x 4 map (keeps where things are: ahead / behind / left /
+    right)."""
 
     channels: int
     out_dim: int
     dtype: Any = jnp.float32
+    stem: str = "patch"
 
     @nn.compact
     def __call__(self, x):
         m, g = x.shape[0], x.shape[1]
-        x = nn.silu(nn.Conv(self.channels, (3, 3), padding="SAME", dtype=self.dtype)(x.astype(self.dtype)))
-        ch = self.channels
-        for i in range(round(math.log2(g // 4))):
-            ch = self.channels * 2 ** min(i + 1, 2)
-            x = nn.Conv(ch, (3, 3), strides=(2, 2), padding="SAME", dtype=self.dtype)(x)
-            x = nn.silu(LayerNorm(dtype=self.dtype)(x))
-        spatial = x.reshape(m, 16, ch)
-        vec = nn.silu(nn.Dense(self.out_dim, dtype=self.dtype)(x.reshape(m, 16 * ch)))
+        x = x.astype(self.dtype)
+        if self.stem == "patch":
+            p, ch = g // 4, self.channels * 4
+            x = x.reshape(m, 4, p, 4, p, -1).transpose(0, 1, 3, 2, 4, 5).reshape(m, 16, -1)  # [M, 16, p*p*C]
+            x = nn.silu(LayerNorm(dtype=self.dtype)(nn.Dense(ch, dtype=self.dtype)(x)))
+            x = x + nn.Dense(ch, dtype=self.dtype)(x)
+            spatial = nn.silu(LayerNorm(dtype=self.dtype)(x))
+        else:
+            x = nn.silu(nn.Conv(self.channels, (3, 3), padding="SAME", dtype=self.dtype)(x))
+            ch = self.channels
+            for i in range(round(math.log2(g // 4))):
+                ch = self.channels * 2 ** min(i + 1, 2)
+                x = nn.Conv(ch, (3, 3), strides=(2, 2), padding="SAME", dtype=self.dtype)(x)
+                x = nn.silu(LayerNorm(dtype=self.dtype)(x))
+            spatial = x.reshape(m, 16, ch)
+        vec = nn.silu(nn.Dense(self.out_dim, dtype=self.dtype)(spatial.reshape(m, 16 * ch)))
         return vec, spatial
 
 
 class InteractionDecoder(nn.Module):
     """D(Z_q, H): codes [B, n, code_dim] and cues [B, n, *cue_shape] -> normalised features [B, n * 2**down, D].
 
-    Causal per token (module docstring)."""
+    Causal per token (module docstring). With ``states`` (:func:`decoder_stream_state`, then what the previous
+    call returned) the n tokens are decoded as the next chunk of a stream: ``(features, new states)``, the
+    frames the whole-sequence call gives for these tokens (each token decoded once; scemos_jax/generation.py)."""
 
     cfg: TokenizerConfig
 
     @nn.compact
-    def __call__(self, z_q, cue=None, train: bool = False):
+    def __call__(self, z_q, cue=None, train: bool = False, states=None):
         c, dt = self.cfg, self.cfg.compute_dtype
         b, n = z_q.shape[:2]
+        new_states = []
+
+        def run(layer, h, *args):  # a causal layer, streamed when states are given
+            if states is None:
+                return layer(h, *args)
+            y, st = layer(h, *args, state=states[len(new_states)])
+            new_states.append(st)
+            return y
+
         x = z_q.astype(dt)  # [B, n, Dz]
         if c.scene != "none":
             if cue is None or tuple(cue.shape) != (b, n, *c.cue_shape):
@@ -241,11 +281,11 @@ class InteractionDecoder(nn.Module):
             cues = cue.reshape(b * n, *c.cue_shape)
             if c.scene == "heightmap":
                 cues = cues[..., None]  # one channel: world height (metres)
-            vec, spatial = SceneEncoder(c.scene_channels, c.scene_dim, dt, name="scene_encoder")(cues)
+            vec, spatial = SceneEncoder(c.scene_channels, c.scene_dim, dt, c.scene_stem, name="scene_encoder")(cues)
             vec = vec.reshape(b, n, c.scene_dim)
             if c.fusion == "concat":
                 x = jnp.concatenate([x, vec], axis=-1)
-        h = CausalConv1D(c.width, 3, dtype=dt)(x)  # [B, n, W]
+        h = run(CausalConv1D(c.width, 3, dtype=dt), x)  # [B, n, W]
         if c.scene != "none" and c.fusion == "film":
             # zero init: the modulation starts as the identity, so early training sees a plain decoder
             gb = nn.Dense(2 * c.width, kernel_init=nn.initializers.zeros, dtype=dt, name="film")(vec)
@@ -262,10 +302,25 @@ class InteractionDecoder(nn.Module):
         for _ in range(c.down):
             for d in range(c.depth):
                 dil = c.dilation_growth ** (c.depth - 1 - d)
-                h = ResBlock1D(c.width, dil, causal=True, dropout=c.dropout, dtype=dt)(h, train)
-            h = CausalUpsample1D(c.width, dtype=dt)(h)
-        h = nn.silu(LayerNorm(dtype=dt)(CausalConv1D(c.width, 3, dtype=dt)(h)))
-        return CausalConv1D(c.feature_dim, 3, dtype=dt)(h).astype(jnp.float32)
+                h = run(ResBlock1D(c.width, dil, causal=True, dropout=c.dropout, dtype=dt), h, train)
+            h = run(CausalUpsample1D(c.width, dtype=dt), h)
+        h = nn.silu(LayerNorm(dtype=dt)(run(CausalConv1D(c.width, 3, dtype=dt), h)))
+        out = run(CausalConv1D(c.feature_dim, 3, dtype=dt), h).astype(jnp.float32)
+        return out if states is None else (out, tuple(new_states))
+
+
+def decoder_stream_state(cfg: TokenizerConfig, batch: int) -> tuple[jax.Array, ...]:
+    """The decoder's streaming state before the first token: zeros, one array per causal convolution in the
+    order :class:`InteractionDecoder` calls them (its input convolution, per stage the ResNet blocks' dilated
+    convolutions and the upsampling, the two output convolutions)."""
+    concat_scene = cfg.scene != "none" and cfg.fusion == "concat"
+    shapes = [conv_state_shape(batch, cfg.code_dim + (cfg.scene_dim if concat_scene else 0))]
+    for _ in range(cfg.down):
+        shapes += [conv_state_shape(batch, cfg.width, 3, cfg.dilation_growth ** (cfg.depth - 1 - d))
+                   for d in range(cfg.depth)]  # fmt: skip
+        shapes.append(conv_state_shape(batch, cfg.width))
+    shapes += [conv_state_shape(batch, cfg.width)] * 2
+    return tuple(jnp.zeros(s, cfg.compute_dtype) for s in shapes)
 
 
 class MotionTokenizer(nn.Module):
@@ -315,6 +370,11 @@ class MotionTokenizer(nn.Module):
     def decode_indices(self, indices, cue=None):
         """Normalised features [B, n * 2**down, D] from token indices [B, n] and cues."""
         return self.decode(self.lookup(indices), cue)
+
+    def decode_stream(self, indices, cue, states):
+        """The next tokens of a stream: (features [B, m * 2**down, D], new states) from token indices [B, m],
+        their cues and the states :func:`decoder_stream_state` starts with (inference: no dropout)."""
+        return self.decoder(self.lookup(indices), cue, False, states)
 
     def __call__(self, features, cue=None, train: bool = False, mask=None):
         z = self.encode(features, train)

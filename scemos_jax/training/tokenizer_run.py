@@ -62,8 +62,12 @@ def _dataclass_from(group: ConfigDict | None, cls, where: str):
 
 
 def tokenizer_config(config: ConfigDict) -> TokenizerConfig:
-    """The :class:`TokenizerConfig` of ``config.model``; checks it against ``config.data.window``."""
-    cfg = _dataclass_from(config.get("model"), TokenizerConfig, "model")
+    """The :class:`TokenizerConfig` of ``config.model``; checks it against ``config.data.window``. A model group
+    without ``scene_stem`` was saved before the patch stem existed: its scene encoder is the "conv" one."""
+    model = config.get("model")
+    if model is not None and "scene_stem" not in model:
+        model = ConfigDict({**model.to_dict(), "scene_stem": "conv"})
+    cfg = _dataclass_from(model, TokenizerConfig, "model")
     if cfg.window != config.data.window:
         raise ConfigError(
             f"config: model.window ({cfg.window}) and data.window ({config.data.window}) must be equal "

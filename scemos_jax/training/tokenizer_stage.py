@@ -186,6 +186,13 @@ class TokenizerStage:
         variables = {"params": state.params, **state.model_state}
         return self.model.apply(variables, jnp.asarray(indices, jnp.int32), cue, method=MotionTokenizer.decode_indices)
 
+    def decode_stream(self, state: TrainState, indices, cue, states):
+        """The next tokens [B, m] of a stream: (normalised features [B, m * 2**down, D], new decoder states);
+        start from ``decoder_stream_state(cfg, B)`` (scemos_jax/models/tokenizer.py)."""
+        variables = {"params": state.params, **state.model_state}
+        return self.model.apply(variables, jnp.asarray(indices, jnp.int32), cue, states,
+                                method=MotionTokenizer.decode_stream)  # fmt: skip
+
 
 def _mpjpe_mm(recon, target, mean, std, mask):
     """Mean per-joint position error (mm) of decoded window-frame joints (root path included), valid rows."""

@@ -1,0 +1,111 @@
+"""Planner speed: jitted training steps per second and the latency of planning one 80-frame segment.
+
+    .venv/bin/python benchmarks/bench_planner.py [--sizes paper,cpu] [--dtypes float32,bfloat16] [--steps N]
+
+Sizes are those of ``experiments/planner/default.py``: ``paper`` (8 layers x 512, batch 32) and ``cpu`` (its
+``demo`` size, 4 layers x 128, the CPU recipe's planner). The vocabulary and inputs are the paper's shapes:
+K = 1024 codes, 20 tokens, a prefix of 64 text slots of the default MiniLM text encoder (384-d) and 49 image
+patches of the default DINOv2 ViT-S/14 (384-d + 4 pose channels). Random weights and batches (speed does not
+depend on them). The training step is jitted with state donation as the training loop does; planning is
+:func:`scemos_jax.models.planner.generate` of 20 tokens with classifier-free guidance (cond and uncond stacked:
+2 rows), greedy, KV-cached. Each figure is the best of ``--repeats`` timings after a warm-up call; every
+configuration runs in the same process, and the ratios are to the first dtype's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, for experiments/
+
+from experiments.planner.default import get_config
+from scemos_jax.models.planner import generate
+from scemos_jax.training.planner_run import planner_config
+from scemos_jax.training.planner_stage import OptimConfig, PlannerStage, random_planner_batch
+
+SIZE_ARGS = {"paper": "paper", "cpu": "demo"}
+
+
+def _best(fn, repeats: int) -> float:
+    jax.block_until_ready(fn())  # warm-up (compiled before)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def bench(size: str, dtype: str, steps: int, repeats: int) -> dict:
+    config = get_config(SIZE_ARGS[size])
+    config.model.dtype = dtype
+    cfg = planner_config(config, codebook_size=1024, max_tokens=20, text_dim=384, image_dim=388, image_patches=49)
+    bs = int(config.train.batch_size)
+    stage = PlannerStage(cfg, OptimConfig(warmup_steps=10, total_steps=1000))
+    batch = jax.device_put(random_planner_batch(cfg, bs, text_len=cfg.max_text_tokens))
+    state = stage.init_state(jax.random.key(0), batch)
+    step = jax.jit(stage.train_step, donate_argnums=0)
+    key = jax.random.key(1)
+    t = time.perf_counter()
+    state, m = step(state, batch, key, None)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t
+    holder = [state]
+
+    def train_steps():
+        for _ in range(steps):
+            holder[0], metrics = step(holder[0], batch, key, None)
+        return metrics
+
+    step_s = _best(train_steps, repeats) / steps
+    one = random_planner_batch(cfg, 1, text_len=cfg.max_text_tokens, seed=1)
+    params = holder[0].params
+
+    def plan():
+        return generate(stage.model, params, one["text_tokens"], one["image"], key, text_mask=one["text_mask"],
+                        num_tokens=20, guidance_scale=2.0).tokens  # fmt: skip
+
+    t = time.perf_counter()
+    jax.block_until_ready(plan())
+    plan_compile_s = time.perf_counter() - t
+    return {
+        "size": size, "dtype": dtype, "batch": bs, "layers": cfg.num_layers, "width": cfg.width,
+        "params": sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params)), "compile_s": compile_s,
+        "step_s": step_s, "plan_s": _best(plan, repeats), "plan_compile_s": plan_compile_s,
+    }  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="paper,cpu")
+    ap.add_argument("--dtypes", default="float32,bfloat16")
+    ap.add_argument("--steps", type=int, default=3, help="training steps per timing")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s), jax {jax.__version__}; "
+          f"load average {os.getloadavg()[0]:.2f}")  # fmt: skip
+    for size in args.sizes.split(","):
+        base = None
+        for dtype in args.dtypes.split(","):
+            r = bench(size, dtype, args.steps, args.repeats)
+            base = base or r
+            print(
+                f"{r['size']:>6} {r['dtype']}: {r['layers']} layers x {r['width']}, batch {r['batch']}, "
+                f"{r['params'] / 1e6:.2f} M params | train {1 / r['step_s']:.2f} steps/s "
+                f"({r['batch'] / r['step_s']:.0f} windows/s; compile {r['compile_s']:.1f} s) | plan 20 tokens with guidance {r['plan_s'] * 1e3:.1f} ms "
+                f"(compile {r['plan_compile_s']:.1f} s) | step {r['step_s'] / base['step_s']:.2f} x, plan "
+                f"{r['plan_s'] / base['plan_s']:.2f} x the first dtype", flush=True,
+            )  # fmt: skip
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
