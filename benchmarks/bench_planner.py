@@ -100,7 +100,8 @@ def main() -> None:
             print(
                 f"{r['size']:>6} {r['dtype']}: {r['layers']} layers x {r['width']}, batch {r['batch']}, "
                 f"{r['params'] / 1e6:.2f} M params | train {1 / r['step_s']:.2f} steps/s "
-                f"({r['batch'] / r['step_s']:.0f} windows/s; compile {r['compile_s']:.1f} s) | plan 20 tokens with guidance {r['plan_s'] * 1e3:.1f} ms "
+                f"({r['batch'] / r['step_s']:.0f} windows/s; compile {r['compile_s']:.1f} s) | plan 20 tokens with "
+                f"guidance {r['plan_s'] * 1e3:.1f} ms "
                 f"(compile {r['plan_compile_s']:.1f} s) | step {r['step_s'] / base['step_s']:.2f} x, plan "
                 f"{r['plan_s'] / base['plan_s']:.2f} x the first dtype", flush=True,
             )  # fmt: skip

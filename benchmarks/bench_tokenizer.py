@@ -84,8 +84,8 @@ def bench(size: str, variant: str, steps: int) -> dict:
     dt = time.perf_counter() - t
     params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
     return {
-        "size": size, "variant": variant + (f":{stem}" if stem else ""), "batch": bs, "width": cfg.width, "codes": cfg.codebook_size,
-        "code_dim": cfg.code_dim, "params": params, "compile_s": compile_s, "steps": steps,
+        "size": size, "variant": variant + (f":{stem}" if stem else ""), "batch": bs, "width": cfg.width,
+        "codes": cfg.codebook_size, "code_dim": cfg.code_dim, "params": params, "compile_s": compile_s, "steps": steps,
         "steps_per_s": steps / dt, "windows_per_s": steps * bs / dt, "loss": float(m["loss"]),
     }  # fmt: skip
 
