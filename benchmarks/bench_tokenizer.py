@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_tokenizer.py [--sizes paper,cpu,tiny] [--variants A1,full,full:conv] [--steps N]
 
 Sizes are those of ``experiments/tokenizer/common.py``: ``paper`` (K = 1024 codes of dim 512, width 512,
-80 frames, batch 128), ``cpu`` (the README experiment: width 128, K = 256, batch 32) and ``tiny``. The batch is
+80 frames, batch 128), ``cpu`` (the README experiment: width 128, K = 256, batch 16) and ``tiny``. The batch is
 random normalised features with start poses inside a stack of 24 synthetic 8 x 6 m height rasters (2 cm cells,
 the size of the synthetic world's rooms), so the heightmap gathers touch realistic amounts of memory. The step is
 jitted once with state donation (as the training loop does); the first call (compile) is timed separately, then
