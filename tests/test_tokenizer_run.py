@@ -7,6 +7,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from ml_collections import ConfigDict
 
 from scemos_jax.cli import main
 from scemos_jax.config import ConfigError, load_config
@@ -36,9 +37,17 @@ FILES = {
 
 
 def test_one_config_per_table_row():
-    present = {p.stem for p in EXP.glob("*.py")} - {"common"}
+    present = {p.stem for p in EXP.glob("*.py")} - {"common", "stem_compare"}  # the builder and a script
     assert present == set(FILES)
     assert set(FILES.values()) == set(ABLATIONS)
+
+
+def test_a_config_saved_before_the_patch_stem_reads_the_conv_stem():
+    config = load_config(str(EXP / "ours.py:tiny"))
+    assert tokenizer_config(config).scene_stem == "patch"  # the default now
+    old = config.to_dict()
+    del old["model"]["scene_stem"]
+    assert tokenizer_config(ConfigDict(old)).scene_stem == "conv"
 
 
 def _context(stage: TokenizerStage, n_scenes: int = 2):
@@ -78,8 +87,8 @@ def test_every_config_builds_its_variant_at_every_size(name):
         dec = state.params["decoder"]
         assert ("scene_encoder" in dec) == (cfg.scene != "none")
         assert ("film" in dec) == (cfg.scene != "none" and cfg.fusion == "film")
-        if cfg.scene == "voxel":  # the L height layers are the scene CNN's input channels
-            assert dec["scene_encoder"]["Conv_0"]["kernel"].shape[2] == cfg.voxel_layers
+        if cfg.scene == "voxel":  # the L height layers of each 8 x 8 patch are the patch embedding's input
+            assert dec["scene_encoder"]["Dense_0"]["kernel"].shape[0] == (cfg.voxel_grid // 4) ** 2 * cfg.voxel_layers
     with pytest.raises(ValueError, match="unknown config argument 'huge'"):
         load_config(f"{path}:huge")
 
