@@ -12,7 +12,6 @@ from scemos_jax.features.cache import prepare
 from scemos_jax.features.encoders import make_image_encoder
 from scemos_jax.generation import GenerationError, Generator
 from scemos_jax.scene.mesh import SceneMeshError
-from scemos_jax.skeleton import JOINT_NAMES
 from scemos_jax.training.planner_run import train_planner_main
 from scemos_jax.training.refiner_run import train_refiner_main
 from scemos_jax.training.tokenizer_run import train_tokenizer_main
@@ -103,7 +102,6 @@ def test_clear_errors(gen, run, tmp_path):
         gen.generate(bad, "walk")
     with pytest.raises(GenerationError, match="neither a scene"):
         gen.generate("no_such_room", "walk")
-    assert len(JOINT_NAMES) == 22
 
 
 # ----------------------------------------------------------------------------------- scemos eval generation

@@ -107,9 +107,9 @@ def test_kv_cache_equals_full_recompute(conditioning, text_input):
     m, params = init(cfg)
     text, mask, image = inputs(cfg, seed=1)
     n = cfg.max_tokens + 1
-    # guided decoding runs the conditional and the unconditional rows through the cache (None: see the
-    # guidance-scale test)
-    for scale in (2.5,):
+    # guided decoding runs the conditional and the unconditional rows through the cache; None: the conditional
+    # rows alone
+    for scale in (None, 2.5):
         plan = generate(m, params, text, image, jax.random.PRNGKey(0), text_mask=mask, num_tokens=n,
                         guidance_scale=scale, return_logits=True)  # fmt: skip
         ref_tok, ref_logits = full_decode(m, params, text, mask, image, n, scale)

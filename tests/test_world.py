@@ -36,15 +36,21 @@ def test_structure_and_texts(world):
         assert covered >= 0.9 * s.length  # every action segment has its text
     texts = " | ".join(world.texts)
     assert any(w in texts for w in ("sit", "seat")) and any(w in texts for w in ("step", "climb", "go up"))
-    # texts name objects with colours that exist in the scene
-    seg = world.info["sequences"][world.sequences[0].id]["segments"]
-    named = [g for g in seg if g["object"]]
-    assert named
-    meta = world.scene_meta(world.sequences[0].scene)
-    for g in named:
-        obj = meta.object(g["object"])
-        if obj.color_name in g["text"]:
-            assert obj.color_name in g["text"]
+    # the texts of segments that act on an object name it (by one of its label's words; "stand up" may not),
+    # and the only colour a text names is its object's own
+    from scemos_jax.data.texts import OBJECT_NAMES
+    from scemos_jax.scene.rooms import PALETTE
+
+    by_label = by_colour = 0
+    for seq in world.sequences:
+        meta = world.scene_meta(seq.scene)
+        for g in (g for g in world.info["sequences"][seq.id]["segments"] if g["object"]):
+            obj, words = meta.object(g["object"]), g["text"].split()
+            colours = {c for c in PALETTE if c in words}
+            assert colours <= {obj.color_name}, (g["text"], obj.color_name)
+            by_colour += bool(colours)
+            by_label += any(name in g["text"] for name in OBJECT_NAMES.get(obj.label, (obj.label,)))
+    assert by_label > 0 and by_colour > 0
 
 
 def test_planted_feet_do_not_slide(world):
