@@ -6,7 +6,8 @@ Sizes are those of ``experiments/tokenizer/common.py``: ``paper`` (K = 1024 code
 80 frames, batch 128), ``cpu`` (the README experiment: width 128, K = 256, batch 16) and ``tiny``. The batch is
 random normalised features with start poses inside a stack of 24 synthetic 8 x 6 m height rasters (2 cm cells,
 the size of the synthetic world's rooms), so the heightmap gathers touch realistic amounts of memory. The step is
-jitted once with state donation (as the training loop does); the first call (compile) is timed separately, then
+jitted once with state donation (as the training loop does) and XLA's cost analysis of the compiled step gives
+its floating-point operations; the compilation is timed separately, then
 ``--steps`` calls (default: 3 for paper, 20 otherwise) are timed after one warm-up call. ``VARIANT:STEM``
 picks the scene encoder's stem (``patch``, the default, or ``conv``, the first design); every variant is timed
 in the same run and each one's step time is printed as a ratio to the first variant's (A1 by default).
@@ -69,12 +70,14 @@ def bench(size: str, variant: str, steps: int) -> dict:
         raise SystemExit("bench_tokenizer: the voxel variant needs occupancy grids; bench a heightmap variant")
     batch = jax.device_put(batch)
     state = jax.jit(stage.init_state)(jax.random.key(0), batch, context)
-    step = jax.jit(stage.train_step, donate_argnums=0)
     key = jax.random.key(1)
     t = time.perf_counter()
+    step = jax.jit(stage.train_step, donate_argnums=0).lower(state, batch, key, context).compile()
+    compile_s = time.perf_counter() - t
+    cost = step.cost_analysis()  # XLA's own count of the compiled step's work
+    cost = cost[0] if isinstance(cost, list | tuple) else cost
     state, m = step(state, batch, key, context)
     jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t
     state, m = step(state, batch, key, context)  # warm-up
     jax.block_until_ready(m)
     t = time.perf_counter()
@@ -85,7 +88,8 @@ def bench(size: str, variant: str, steps: int) -> dict:
     params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
     return {
         "size": size, "variant": variant + (f":{stem}" if stem else ""), "batch": bs, "width": cfg.width,
-        "codes": cfg.codebook_size, "code_dim": cfg.code_dim, "params": params, "compile_s": compile_s, "steps": steps,
+        "gflops": float(cost.get("flops", float("nan"))) / 1e9, "codes": cfg.codebook_size,
+        "code_dim": cfg.code_dim, "params": params, "compile_s": compile_s, "steps": steps,
         "steps_per_s": steps / dt, "windows_per_s": steps * bs / dt, "loss": float(m["loss"]),
     }  # fmt: skip
 
@@ -110,7 +114,8 @@ def main() -> None:
             base = base or step_s
             print(
                 f"{r['size']:>6} {r['variant']}: batch {r['batch']}, width {r['width']}, K={r['codes']} x "
-                f"{r['code_dim']}, {r['params'] / 1e6:.2f} M params | compile {r['compile_s']:.1f} s | {step_s:.3f} "
+                f"{r['code_dim']}, {r['params'] / 1e6:.2f} M params, {r['gflops']:.3g} GFLOP/step (XLA) | compile "
+                f"{r['compile_s']:.1f} s | {step_s:.3f} "
                 f"s/step ({r['windows_per_s']:.0f} windows/s, {r['steps']} steps timed) | {step_s / base:.2f} x the "
                 f"first variant", flush=True,
             )  # fmt: skip
