@@ -5,8 +5,9 @@
 Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
 ``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]), ``curve-*.json`` (curves.py) and
 ``teacher-forced-*.json`` (teacher_forced.py), ``sweep-*.json`` (evaluations at other guidance scales)
-and ``recipe-cpu-<gt|random>.json`` (the eval of ``scemos demo --size cpu``), and rewrites the block between
-``<!-- tables:start -->`` and ``<!-- tables:end -->`` of experiments/generation/README.md. ``--check`` exits 1
+and ``recipe-cpu[-goal]-<gt|random>.json`` (the eval of ``scemos demo --size cpu [--goal-weight 1]``), and
+rewrites the block between ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of
+experiments/generation/README.md. ``--check`` exits 1
 when the README's block is not what the results give.
 """
 
@@ -24,6 +25,8 @@ from experiments.generation.pipeline import ROWS as PIPELINE_ROWS  # noqa: E402
 
 ROWS = (*PIPELINE_ROWS, "oracle")  # the pipeline's rows, then its true-token ceiling
 START, END = "<!-- tables:start -->", "<!-- tables:end -->"
+# the CPU recipe's evaluations: (row label, file stem of <stem>-<gt|random>.json)
+RECIPES = (("recipe", "recipe-cpu"), ("recipe + goal head", "recipe-cpu-goal"))
 
 
 def _load(path: Path):
@@ -82,17 +85,21 @@ def tables(results: Path) -> str:
                        f"{m['penetration_mean_mm']:.2f} | {m['penetration_max_mm']:.1f} | {m['codebook_usage']:.3f} | "
                        f"{r['step']} |")  # fmt: skip
         out.append("")
-    recipe = [(h, _load(results / f"recipe-cpu-{h}.json")) for h in ("gt", "random")]
-    if all(r for _, r in recipe):
-        r0 = recipe[0][1]
-        out.append(f"**The CPU recipe** (`scemos demo --size cpu`: its own 24-room world, DINOv2 ViT-S/14 features "
-                   f"of the ego view, planner step {r0['planner_step']}; {r0['num_samples']} test annotations, "
+    recipes = [(label, [(h, _load(results / f"{stem}-{h}.json")) for h in ("gt", "random")])
+               for label, stem in RECIPES]  # fmt: skip
+    recipes = [(label, recs) for label, recs in recipes if all(r for _, r in recs)]
+    if recipes:
+        r0 = recipes[0][1][0][1]
+        steps = ", ".join(f"{label}: planner step {recs[0][1]['planner_step']}" for label, recs in recipes)
+        out.append(f"**The CPU recipe** (`scemos demo --size cpu [--goal-weight W]`: its own 24-room world, DINOv2 "
+                   f"ViT-S/14 features of the ego view; {steps}; {r0['num_samples']} test annotations, "
                    f"{r0['metrics']['goal_samples']} of which must move to their goal):")  # fmt: skip
         out.append("")
         out.append(markdown_header())
-        for h, r in recipe:
-            out.append(markdown_row("ground truth", h, r["ground_truth"]))
-            out.append(markdown_row("recipe", h, r["metrics"]))
+        for i, h in enumerate(("gt", "random")):
+            out.append(markdown_row("ground truth", h, recipes[0][1][i][1]["ground_truth"]))
+            for label, recs in recipes:
+                out.append(markdown_row(label, h, recs[i][1]["metrics"]))
         out.append("")
     tf = [_load(p) for p in sorted(results.glob("teacher-forced-*.json"))]
     if tf:
