@@ -24,18 +24,9 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
 
 
 def cmd_data_info(args) -> int:
-    from scemos_jax.data.format import dataset_summary, load_dataset
+    from scemos_jax.data.format import load_dataset, summary_text
 
-    ds = load_dataset(args.dir)
-    summary = dataset_summary(ds, window=args.window, stride=args.stride)
-    print(f"dataset {ds.name!r} (source: {ds.source}, format v{ds.index['format_version']}, {ds.fps} fps) at {ds.root}")
-    print(f"windows: {args.window} frames at stride {args.stride}")
-    cols = ["sequences", "frames", "hours", "windows", "scenes", "texts", "distinct_texts"]
-    print(f"{'split':<6}" + "".join(f"{c:>15}" for c in cols))
-    for split, row in summary.items():
-        print(f"{split:<6}" + "".join(f"{row[c]:>15}" for c in cols))
-    total = {c: sum(r[c] for r in summary.values()) for c in cols if c != "distinct_texts"}
-    print(f"{'all':<6}" + "".join(f"{round(total[c], 4):>15}" for c in cols if c in total) + f"{len(ds.texts):>15}")
+    print(summary_text(load_dataset(args.dir), window=args.window, stride=args.stride))
     return 0
 
 

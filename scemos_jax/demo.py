@@ -95,8 +95,7 @@ def _distance_to_object(meta, name: str, xz) -> float:
 
 def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     from scemos_jax import viz
-    from scemos_jax.cli import main as cli_main
-    from scemos_jax.data.format import DatasetError, load_dataset
+    from scemos_jax.data.format import DatasetError, load_dataset, summary_text
     from scemos_jax.data.world import WorldConfig, build_world
     from scemos_jax.evaluation.tokenizer_eval import eval_path, eval_tokenizer_main
     from scemos_jax.features.cache import prepare
@@ -126,7 +125,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         _log(f"1/6 building the synthetic world ({cfg.num_scenes} scenes x {cfg.sequences_per_scene} sequences)")
         world = WorldConfig(num_scenes=cfg.num_scenes, sequences_per_scene=cfg.sequences_per_scene)
         ds = timed("world", lambda: build_world(data, world, seed=cfg.seed, overwrite=True))
-    cli_main(["data", "info", str(data)])
+    print(summary_text(ds), flush=True)
     seq = ds.sequences[0]
     mesh, meta = load_scene_mesh(ds.scene_mesh_path(seq.scene)), ds.scene_meta(seq.scene)
     pos = ds.sequence_arrays(0)["positions"]

@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from scemos_jax import io
+from scemos_jax.data.errors import DatasetError
+from scemos_jax.data.windows import compute_normalizer, window_index
 from scemos_jax.motion import FEATURE_DIM, FPS, Normalizer
 from scemos_jax.scene.meta import SceneMeta, SceneMetaError, load_scene_meta
 from scemos_jax.skeleton import JOINT_NAMES, NUM_JOINTS
@@ -56,10 +58,6 @@ ARRAYS = {
 # The kinds of action an annotation may name (``interaction``); the text templates' kinds plus reaching.
 INTERACTIONS = ("walk_to", "walk", "walk_fast", "walk_slow", "turn", "sit", "sit_idle", "stand_up", "step_up",
                 "step_down", "idle", "lie", "reach")  # fmt: skip
-
-
-class DatasetError(ValueError):
-    """A dataset folder that cannot be read; the message names the file and the field."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -443,8 +441,6 @@ class DatasetWriter:
                 np.save(tmp / "arrays" / f"{name}.npy", arr.astype(dtype), allow_pickle=False)
             io.write_json(tmp / "dataset.json", index)
             ds = load_dataset(tmp, require_stats=False)
-            from scemos_jax.data.windows import compute_normalizer  # windows imports this module
-
             norm = compute_normalizer(ds, STATS_WINDOW, STATS_STRIDE, progress=progress)
             io.write_npz(tmp / "stats.npz", mean=norm.mean, std=norm.std)
         return load_dataset(self.path)
@@ -452,8 +448,6 @@ class DatasetWriter:
 
 def dataset_summary(ds: Dataset, window: int = 80, stride: int = 20) -> dict[str, dict]:
     """Per split: sequences, frames, hours, windows (of ``window`` frames at ``stride``), scenes, texts."""
-    from scemos_jax.data.windows import window_index
-
     out = {}
     for split in SPLITS:
         idx = ds.split_sequences(split)
@@ -468,3 +462,20 @@ def dataset_summary(ds: Dataset, window: int = 80, stride: int = 20) -> dict[str
             "distinct_texts": len({t.text for i in idx for t in ds.sequences[i].texts}),
         }
     return out
+
+
+def summary_text(ds: Dataset, window: int = 80, stride: int = 20) -> str:
+    """What ``scemos data info`` prints: the dataset's source and format, and :func:`dataset_summary` per split."""
+    summary = dataset_summary(ds, window=window, stride=stride)
+    cols = ["sequences", "frames", "hours", "windows", "scenes", "texts", "distinct_texts"]
+    lines = [
+        f"dataset {ds.name!r} (source: {ds.source}, format v{ds.index['format_version']}, {ds.fps} fps) at {ds.root}",
+        f"windows: {window} frames at stride {stride}",
+        f"{'split':<6}" + "".join(f"{c:>15}" for c in cols),
+    ]
+    for split, row in summary.items():
+        lines.append(f"{split:<6}" + "".join(f"{row[c]:>15}" for c in cols))
+    total = {c: sum(r[c] for r in summary.values()) for c in cols if c != "distinct_texts"}
+    totals = "".join(f"{round(total[c], 4):>15}" for c in cols if c in total)
+    lines.append(f"{'all':<6}{totals}{len(ds.texts):>15}")
+    return "\n".join(lines)

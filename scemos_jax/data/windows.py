@@ -16,12 +16,17 @@ Batches are dicts of NumPy arrays (host memory; the training loop puts them on d
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from tqdm.auto import tqdm
 
-from scemos_jax.data.format import Dataset, DatasetError
+from scemos_jax.data.errors import DatasetError
 from scemos_jax.motion import FEATURE_DIM, Normalizer, encode
 from scemos_jax.rotations import quat_to_rot6d
+
+if TYPE_CHECKING:  # the format module imports this one
+    from scemos_jax.data.format import Dataset
 
 WINDOW = 80
 STRIDE = 20

@@ -31,6 +31,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from scemos_jax.scene.furniture import scene_boxes
 from scemos_jax.scene.meta import SceneMeta
 
 _SQRT2 = math.sqrt(2.0)
@@ -458,11 +459,9 @@ def random_free_point(free: FreeSpace, rng: np.random.Generator, n: int | None =
 def surface_height(meta: SceneMeta, x, z, *, boxes: np.ndarray | None = None) -> np.ndarray:
     """Top-surface height (world y, m) of the scene at world points (x, z) (broadcast; any shape): the highest
     box top above each point, as a ray cast straight down onto the mesh sees it (walls count, at their
-    height); 0 (the ground plane) where no box is. ``boxes``: :func:`scemos_jax.scene.rooms.scene_boxes`
+    height); 0 (the ground plane) where no box is. ``boxes``: :func:`scemos_jax.scene.furniture.scene_boxes`
     of ``meta``, to reuse across calls."""
     if boxes is None:
-        from scemos_jax.scene.rooms import scene_boxes  # rooms imports this module; import here, not at the top
-
         boxes = scene_boxes(meta)
     x, z = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(z, dtype=np.float64))
     px, pz = x.reshape(-1), z.reshape(-1)

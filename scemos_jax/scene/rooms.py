@@ -5,7 +5,8 @@ and its :class:`~scemos_jax.scene.meta.SceneMeta` (objects with labels, named co
 ranges, top heights and interaction targets). Everything is drawn from ``numpy.random.default_rng(seed)``, so a
 seed always gives the same room, byte for byte.
 
-Geometry is a pure function of the metadata: :func:`object_parts` rebuilds each object's boxes from its label,
+Geometry is a pure function of the metadata: :func:`~scemos_jax.scene.furniture.object_parts` (the catalogue's
+geometry has its own module, scemos_jax/scene/furniture.py) rebuilds each object's boxes from its label,
 bounds, yaw and top height, and the room mesh is built from those parts (:func:`build_mesh`). A scene read back
 from its JSON therefore has the exact surface the mesh has (:func:`scemos_jax.scene.navigation.surface_height`
 uses the same parts). The catalogue (local frame: front faces local +Z, footprint centred on the origin; yaws
@@ -45,7 +46,15 @@ import trimesh
 
 from scemos_jax.io import write_bytes, write_json
 from scemos_jax.scene import navigation
-from scemos_jax.scene.meta import SceneMeta, SceneObject, Target
+from scemos_jax.scene.furniture import (  # noqa: F401  (scene_boxes: importable from here as before)
+    FURNITURE_LABELS,
+    catalogue_targets,
+    local_targets,
+    object_parts,
+    rect_to_world,
+    scene_boxes,
+)
+from scemos_jax.scene.meta import SceneMeta, SceneObject
 
 PALETTE: dict[str, tuple[float, float, float]] = {
     "red": (0.80, 0.12, 0.12),
@@ -64,7 +73,6 @@ PALETTE: dict[str, tuple[float, float, float]] = {
 FLOOR_COLORS = ("grey", "brown", "beige", "white")
 WALL_COLORS = ("white", "beige", "grey")
 
-FURNITURE_LABELS = ("chair", "sofa", "bed", "table", "stool", "platform", "stairs")
 SEAT_LABELS = ("chair", "sofa", "stool")
 CLIMB_LABELS = ("platform", "stairs")
 SHELL_LABELS = ("floor", "wall")
@@ -77,15 +85,9 @@ SOFA_WIDTH, SOFA_DEPTH, SOFA_BACK = (1.30, 2.20), (0.80, 1.00), (0.30, 0.50)
 BED_LENGTH, BED_WIDTH, BED_HEADBOARD = (1.90, 2.15), (0.90, 1.60), (0.30, 0.60)
 TABLE_WIDTH, TABLE_DEPTH = (0.80, 1.60), (0.60, 1.00)
 PLATFORM_SIZE = (0.60, 1.20)
-STAIR_WIDTH, STAIR_RUN, STAIR_NOMINAL_RUN, STAIR_MAX_STEPS = (0.60, 1.00), (0.27, 0.33), 0.30, 4
+STAIR_WIDTH, STAIR_RUN, STAIR_MAX_STEPS = (0.60, 1.00), (0.27, 0.33), 4
 
-# Proportions that are functions of the overall size, so the parts can be rebuilt from the metadata alone.
-_CHAIR_BACK_FRAC, _CHAIR_ARMS_MIN_WIDTH, _CHAIR_ARM_W, _CHAIR_ARM_H = 0.15, 0.54, 0.05, 0.20
-_SOFA_BACK_FRAC, _SOFA_ARM_W, _SOFA_FOOT, _SOFA_SEAT_W = 0.22, 0.15, 0.08, 0.60
-_BED_HEADBOARD_T, _BED_LEG_H, _BED_MATTRESS, _BED_PELVIS_FROM_HEAD = 0.08, 0.12, 0.18, 0.85
-_SEAT_T, _LEG = 0.05, 0.04
 
-_QUARTER = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))  # (cos, sin) of k * 90 degrees, exact
 _YAWS = (0.0, math.pi / 2, math.pi, -math.pi / 2)
 _ROOM_ID = re.compile(r"^[A-Za-z0-9_.-]+$")
 
@@ -173,175 +175,6 @@ class Room:
         write_bytes(mesh_path, self.ply_bytes())
         write_json(meta_path, self.meta.to_json())
         return mesh_path, meta_path
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Catalogue geometry (local frame) and its placement in the world
-
-
-def _quarter_turns(yaw: float, what: str) -> int:
-    k = round(yaw / (math.pi / 2))
-    if abs(yaw - k * math.pi / 2) > 1e-6:
-        raise ValueError(
-            f"{what}: yaw {yaw:.6f} is not a multiple of 90 degrees; catalogue parts must stay axis-aligned"
-        )
-    return k % 4
-
-
-def _to_world(k: int, cx: float, cz: float, x: float, z: float) -> tuple[float, float]:
-    c, s = _QUARTER[k]  # rotate_y: local +Z -> (sin yaw, 0, cos yaw)
-    return cx + c * x + s * z, cz - s * x + c * z
-
-
-def _rect_to_world(k, cx, cz, x0, z0, x1, z1) -> tuple[float, float, float, float]:
-    ax, az = _to_world(k, cx, cz, x0, z0)
-    bx, bz = _to_world(k, cx, cz, x1, z1)
-    return min(ax, bx), min(az, bz), max(ax, bx), max(az, bz)
-
-
-def _stairs_steps(d: float) -> int:
-    return max(1, round(d / STAIR_NOMINAL_RUN))
-
-
-def _sofa_seats(w: float) -> int:
-    return int(np.clip(math.floor((w - 2 * _SOFA_ARM_W) / _SOFA_SEAT_W), 1, 3))
-
-
-def _corners(x0, x1, z0, z1, size):
-    """Four size x size squares (x0, z0, x1, z1) in the corners of a rectangle."""
-    xs, zs = ((x0, x0 + size), (x1 - size, x1)), ((z0, z0 + size), (z1 - size, z1))
-    return [(a, b, c, d) for a, b in xs for c, d in zs]
-
-
-def _local_parts(label: str, w: float, d: float, h: float, top: float) -> list[tuple[float, ...]]:
-    """Boxes (x0, y0, z0, x1, y1, z1) of a catalogue piece in its local frame (front +Z, y from its base)."""
-    x0, x1, z0, z1 = -w / 2, w / 2, -d / 2, d / 2
-    if label == "chair":
-        bt = _CHAIR_BACK_FRAC * d
-        legs = [(a, 0.0, c, b, top - _SEAT_T, e) for a, b, c, e in _corners(x0, x1, z0, z1, _LEG)]
-        parts = [(x0, top - _SEAT_T, z0 + bt, x1, top, z1), (x0, top - _SEAT_T, z0, x1, h, z0 + bt), *legs]
-        if w >= _CHAIR_ARMS_MIN_WIDTH:
-            a = _CHAIR_ARM_W
-            parts += [
-                (x0, top, z0 + bt, x0 + a, top + _CHAIR_ARM_H, z1),
-                (x1 - a, top, z0 + bt, x1, top + _CHAIR_ARM_H, z1),
-            ]
-        return parts
-    if label == "stool":
-        legs = [(a, 0.0, c, b, top - _SEAT_T, e) for a, b, c, e in _corners(x0, x1, z0, z1, _LEG)]
-        return [(x0, top - _SEAT_T, z0, x1, top, z1), *legs]
-    if label == "sofa":
-        bt, aw, f = _SOFA_BACK_FRAC * d, _SOFA_ARM_W, _SOFA_FOOT
-        ah = float(np.clip(0.5 * (h - top), 0.15, 0.25))
-        feet = [(a, 0.0, c, b, f, e) for a, b, c, e in _corners(x0, x1, z0, z1, 0.06)]
-        return [
-            (x0 + aw, f, z0 + bt, x1 - aw, top, z1),
-            (x0, f, z0, x1, h, z0 + bt),
-            (x0, f, z0 + bt, x0 + aw, top + ah, z1),
-            (x1 - aw, f, z0 + bt, x1, top + ah, z1),
-            *feet,
-        ]
-    if label == "bed":
-        hb, lh, m = _BED_HEADBOARD_T, _BED_LEG_H, _BED_MATTRESS
-        legs = [(a, 0.0, c, b, lh, e) for a, b, c, e in _corners(x0 + hb, x1, z0, z1, 0.06)]
-        return [
-            (x0, 0.0, z0, x0 + hb, h, z1),
-            (x0 + hb, lh, z0, x1, top - m, z1),
-            (x0 + hb, top - m, z0, x1, top, z1),
-            *legs,
-        ]
-    if label == "table":
-        legs = [
-            (a, 0.0, c, b, top - 0.04, e) for a, b, c, e in _corners(x0 + 0.03, x1 - 0.03, z0 + 0.03, z1 - 0.03, 0.05)
-        ]
-        return [(x0, top - 0.04, z0, x1, top, z1), *legs]
-    if label == "platform":
-        return [(x0, 0.0, z0, x1, top, z1)]
-    if label == "stairs":
-        n = _stairs_steps(d)
-        u = d / n
-        return [(x0, 0.0, z1 - (i + 1) * u, x1, top * (i + 1) / n, z1 - i * u) for i in range(n)]
-    raise ValueError(f"no catalogue geometry for label {label!r}")
-
-
-def _local_targets(label, w, d, h, top, stand_distance, pelvis) -> list[tuple[str, float, float, float, float]]:
-    """(kind, x, y, z, heading offset from the object's yaw) in the local frame; stand targets last."""
-    back = math.pi  # facing the object from its front
-    if label == "chair":
-        bt = _CHAIR_BACK_FRAC * d
-        zs = -d / 2 + bt + min(0.15, (d - bt) / 2)
-        return [("sit", 0.0, top + pelvis, zs, 0.0), ("stand", 0.0, 0.0, d / 2 + stand_distance, back)]
-    if label == "stool":
-        return [("sit", 0.0, top + pelvis, 0.0, 0.0), ("stand", 0.0, 0.0, d / 2 + stand_distance, back)]
-    if label == "sofa":
-        bt, n = _SOFA_BACK_FRAC * d, _sofa_seats(w)
-        inner = w - 2 * _SOFA_ARM_W
-        xs = [-inner / 2 + inner * (j + 0.5) / n for j in range(n)]
-        zs = -d / 2 + bt + min(0.2, (d - bt) / 2)
-        return [("sit", x, top + pelvis, zs, 0.0) for x in xs] + [
-            ("stand", x, 0.0, d / 2 + stand_distance, back) for x in xs
-        ]
-    if label == "bed":
-        lie_x = -w / 2 + _BED_HEADBOARD_T + _BED_PELVIS_FROM_HEAD
-        return [
-            ("sit", 0.0, top + pelvis, d / 2 - 0.25, 0.0),
-            ("lie", lie_x, top + pelvis, 0.0, -math.pi / 2),  # head towards the headboard at local -X
-            ("stand", 0.0, 0.0, d / 2 + stand_distance, back),
-        ]
-    if label == "table":
-        return [("stand", 0.0, 0.0, d / 2 + stand_distance, back)]
-    if label == "platform":
-        return [("step", 0.0, top, 0.0, back), ("stand", 0.0, 0.0, d / 2 + stand_distance, back)]
-    if label == "stairs":
-        n = _stairs_steps(d)
-        u = d / n
-        steps = [("step", 0.0, top * (i + 1) / n, d / 2 - (i + 0.5) * u, back) for i in range(n)]
-        return [*steps, ("stand", 0.0, 0.0, d / 2 + stand_distance, back)]
-    return []
-
-
-def _frame(obj: SceneObject) -> tuple[int, float, float, float, float, float, float]:
-    """(quarter turns, centre x, centre z, base y, local width, local depth, height) of a catalogue object."""
-    k = _quarter_turns(obj.yaw, f"object {obj.name!r}")
-    (ax, ay, az), (bx, by, bz) = obj.box_min, obj.box_max
-    ex, ez = bx - ax, bz - az
-    w, d = (ex, ez) if k % 2 == 0 else (ez, ex)
-    return k, (ax + bx) / 2, (az + bz) / 2, ay, w, d, by - ay
-
-
-def object_parts(obj: SceneObject) -> np.ndarray:
-    """World boxes [P, 2, 3] (min, max corners; metres) of an object, rebuilt from its metadata alone.
-
-    Catalogue labels get their parts (see the module docstring); floor, walls and unknown labels are one solid
-    box, their bounds. Raises ValueError for a catalogue object whose yaw is not a multiple of 90 degrees.
-    """
-    if obj.label not in FURNITURE_LABELS:
-        return np.array([[obj.box_min, obj.box_max]], dtype=np.float64)
-    k, cx, cz, base, w, d, h = _frame(obj)
-    out = []
-    for x0, y0, z0, x1, y1, z1 in _local_parts(obj.label, w, d, h, obj.top_height):
-        wx0, wz0, wx1, wz1 = _rect_to_world(k, cx, cz, x0, z0, x1, z1)
-        out.append([[wx0, base + y0, wz0], [wx1, base + y1, wz1]])
-    return np.asarray(out, dtype=np.float64)
-
-
-def scene_boxes(meta: SceneMeta) -> np.ndarray:
-    """All boxes [B, 2, 3] of the scene (every object's :func:`object_parts`, in object order)."""
-    return np.concatenate([object_parts(o) for o in meta.objects], axis=0)
-
-
-def catalogue_targets(obj: SceneObject, stand_distance: float = 0.45, pelvis_above_seat: float = 0.10):
-    """The interaction targets (tuple of Target, world frame) of a catalogue object, from its metadata."""
-    if obj.label not in FURNITURE_LABELS:
-        return ()
-    k, cx, cz, base, w, d, h = _frame(obj)
-    out = []
-    for kind, x, y, z, off in _local_targets(obj.label, w, d, h, obj.top_height, stand_distance, pelvis_above_seat):
-        wx, wz = _to_world(k, cx, cz, x, z)
-        out.append(
-            Target(kind, (float(wx), float(base + y), float(wz)), float(math.remainder(obj.yaw + off, 2 * math.pi)))
-        )
-    return tuple(out)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -461,7 +294,7 @@ def _inside(r, lo, hi) -> bool:
 def _apron_local(p: _Piece, cfg: RoomConfig) -> tuple[float, float, float, float]:
     """The floor in front of a piece that must stay clear so its stand targets are free: stand spots plus the
     body radius and a 0.1 m pad, in the local frame."""
-    stands = [t for t in _local_targets(p.label, p.w, p.d, p.h, p.top, cfg.stand_distance, 0.0) if t[0] == "stand"]
+    stands = [t for t in local_targets(p.label, p.w, p.d, p.h, p.top, cfg.stand_distance, 0.0) if t[0] == "stand"]
     a = cfg.body_radius + 0.1
     xs = [t[1] for t in stands]
     return min(xs) - a, p.d / 2, max(xs) + a, p.d / 2 + cfg.stand_distance + a
@@ -497,7 +330,7 @@ def _try_place(p: _Piece, placed: list[_Piece], rng, cfg: RoomConfig, lo, hi) ->
         if not _inside(rect, lo, hi):
             continue
         cx, cz = (rect[0] + rect[2]) / 2, (rect[1] + rect[3]) / 2
-        apron = _rect_to_world(k, cx, cz, *_apron_local(p, cfg))
+        apron = rect_to_world(k, cx, cz, *_apron_local(p, cfg))
         if not _inside(apron, lo, hi):
             continue
         if any(_gap(rect, q.rect) < g or _gap(rect, q.apron) < 0 or _gap(apron, q.rect) < 0 for q in placed):
