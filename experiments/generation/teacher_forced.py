@@ -54,7 +54,7 @@ def main(argv=None) -> int:
             for key, v in m.items():  # goal metrics are means over the rows with a goal, the others over all
                 sums[key] = sums.get(key, 0.0) + float(v) * (kg if key.startswith("goal") else k)
             n, n_goal = n + k, n_goal + kg
-        out["splits"][split] = {"windows": n, **{k: v / (n_goal if k.startswith("goal") else n)
+        out["splits"][split] = {"windows": n, **{k: v / max(n_goal if k.startswith("goal") else n, 1)
                                                  for k, v in sums.items()}}  # fmt: skip
         goals = loader.goals[loader.has_goal]
         if stage.cfg.goal_weight > 0 and len(goals):
