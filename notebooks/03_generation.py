@@ -25,9 +25,10 @@
 # %% [markdown]
 # **The motion will look untrained.** Every stage here is a toy (a 1-layer planner, a 32-code tokenizer) trained
 # for 4 steps on 3 short sequences, so the body drifts and wobbles and rarely goes where the prompt says: the
-# point is the interfaces and the outputs. For motion that walks to the object and sits down, train a real run
-# with `scemos demo --size cpu` (about 2 hours on 2 CPU cores; `make demo` is the 15-minute version) and load
-# its `run/` folder with `Generator.load` below.
+# point is the interfaces and the outputs. For the best this project reaches on 2 CPU cores, train a real run
+# with `scemos demo --size cpu` (about 2 hours; `make demo` is the 15-minute version) and load its `run/` folder
+# with `Generator.load` below; its motion walks, sits and steps plausibly, but in unseen rooms it does not yet
+# reach most of the objects its prompts name (measured in experiments/generation/README.md).
 
 # %%
 import os
