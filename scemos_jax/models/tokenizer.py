@@ -215,7 +215,8 @@ class SceneEncoder(nn.Module):
     """Per-cue encoder: cues [M, g, g, C] -> (vector [M, out_dim], spatial features [M, 16, C'] of a 4 x 4 map).
 
     ``stem="patch"`` (default): the cue is cut into a 4 x 4 grid of (g/4) x (g/4) patches; each patch is
-    embedded by a dense layer (lossless: (g/4)^2 C heights into 4 x channels features) and a per-patch MLP
+    embedded by a dense layer ((g/4)^2 C heights into 4 x channels features: lossless when that is at least as
+    many, as at the paper's 32 channels, 128 features for an 8 x 8 patch) and a residual per-patch layer
     (LayerNorm, SiLU); no work at the full g x g resolution. ``stem="conv"``: the first design -- a 3x3 stem
     convolution at full resolution, then stride-2 3x3 convolutions (LayerNorm, SiLU) until the map is 4 x 4
     (32 x 32 cues: 31 GMAC per 2,560 cues at 32 channels against ~1.7 for the patch stem). Either way the
