@@ -334,6 +334,7 @@ def test_prefix_tokens_are_kept_and_the_rest_continues_from_them():
         generate(m, params, text, image, key, text_mask=mask, prefix_tokens=free)
 
 
+@pytest.mark.slow
 def test_goal_head_learns_from_the_view_and_ignores_rows_without_a_goal():
     """With goal_weight > 0 the start token's output predicts a body-frame goal: trained on goals that are a
     function of the image input, the error falls far below the spread of the goals; rows whose goal_mask is
@@ -375,6 +376,7 @@ def test_goal_head_learns_from_the_view_and_ignores_rows_without_a_goal():
         tiny(goal_weight=-1.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("conditioning", ["prefix", "concat"])
 def test_bfloat16_computation_matches_float32(conditioning):
     """dtype="bfloat16" computes the dense layers in bfloat16 on the same float32 parameters: the teacher-forced
