@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 
-def build(tmp: Path):
+def build(tmp: Path, scene_stem: str = "patch"):
     from scemos_jax import motion
     from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
     from scemos_jax.generation import Generator
@@ -39,7 +39,7 @@ def build(tmp: Path):
     norm = motion.Normalizer(np.zeros(motion.FEATURE_DIM, np.float32), np.full(motion.FEATURE_DIM, 0.05, np.float32))
     key = jax.random.key(0)
 
-    tok = TokenizerStage(TokenizerConfig(), norm)  # paper size: width 512, K = 1024 codes of 512
+    tok = TokenizerStage(TokenizerConfig(scene_stem=scene_stem), norm)  # paper size: width 512, K = 1024 x 512
     stack = RasterStack.from_rasters([compute_height_raster(room.mesh, 0.02)], ["bench_room"])
     ctx = tok.make_context(rasters=stack)
     batch = {"features": np.zeros((1, 80, motion.FEATURE_DIM), np.float32), "start": np.zeros((1, 3), np.float32),
@@ -78,6 +78,12 @@ def _end_to_end(gen, ply, start, segments, repeats):
     return first, total, timings
 
 
+# (label, the tokenizer's scene stem, streaming decode): the first row is how generation ran before the streaming
+# decoder and the patch stem existed
+VARIANTS = (("conv stem, re-decoding (before)", "conv", False), ("patch stem, re-decoding", "patch", False),
+            ("patch stem, streaming (now)", "patch", True))  # fmt: skip
+
+
 def main() -> None:
     import os
 
@@ -87,23 +93,22 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--segments", type=int, default=1)
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        gen, ply, meta, params = build(Path(tmp))
-        print(f"device: {jax.devices()[0].platform} x{jax.device_count()}; parameters: {params}")
-        print(f"load average before: {os.getloadavg()[0]:.2f}")
-        start = ((meta.floor_min[0] + meta.floor_max[0]) / 2, (meta.floor_min[1] + meta.floor_max[1]) / 2, 0.0)
-        frames = 80 * args.segments
-        results = {}
-        # before: the whole sequence re-decoded after each token; after: each token decoded once (streaming)
-        for name, streaming in (("re-decoding", False), ("streaming", True)):
+    print(f"device: {jax.devices()[0].platform} x{jax.device_count()}; load average before: {os.getloadavg()[0]:.2f}")
+    frames = 80 * args.segments
+    results = {}
+    for label, stem, streaming in VARIANTS:
+        with tempfile.TemporaryDirectory() as tmp:
+            gen, ply, meta, params = build(Path(tmp), stem)
             gen._decode = make_causal_decoder(gen.tok_stage, streaming=streaming)
+            start = ((meta.floor_min[0] + meta.floor_max[0]) / 2, (meta.floor_min[1] + meta.floor_max[1]) / 2, 0.0)
             first, total, timings = _end_to_end(gen, ply, start, args.segments, args.repeats)
-            results[name] = total
-            stages = ", ".join(f"{k} {v:.3f}" for k, v in timings.items())
-            print(f"[{name}] first call (compiles): {first:.1f} s; {frames} frames end to end: {total:.3f} s (best "
-                  f"of {args.repeats}); per stage (s): {stages}")  # fmt: skip
-        print(f"end to end, re-decoding / streaming: {results['re-decoding'] / results['streaming']:.2f}x")
-        print(f"load average after: {os.getloadavg()[0]:.2f}")
+        results[label] = total
+        stages = ", ".join(f"{k} {v:.3f}" for k, v in timings.items())
+        print(f"[{label}] parameters {params}; first call (compiles) {first:.1f} s; {frames} frames end to end "
+              f"{total:.3f} s (best of {args.repeats}); per stage (s): {stages}", flush=True)  # fmt: skip
+    base = results[VARIANTS[0][0]]
+    print("end to end, before / each: " + ", ".join(f"{k} {base / v:.2f}x" for k, v in results.items()))
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
