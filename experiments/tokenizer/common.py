@@ -7,10 +7,11 @@ the run size:
 
 * None or ``"paper"`` — the paper (Sec. 4.1): K = 1024 codes of dim 512, width 512, 80 frames -> 20 tokens,
   Adam lr 1e-5, batch 128, ~700k iterations, lambda_rec 1, beta 0.1, heightmap 32 x 32 over +-0.6 m.
-* ``"cpu"`` — the size of the CPU experiment in README.md: width 128, K = 256 codes of dim 128, scene CNN with
-  4 base channels and 32-d token features, batch 16, Adam lr 2e-4, CPU_STEPS steps: on a quiet 2-core CPU about
-  1 (A1), 3.5 (ours) and 8 (A2b, 64 x 64 maps) minutes; 2.5-18 minutes when the cores are shared. The
-  variant-defining fields (cue type, grid size and radius, fusion) are the paper's.
+* ``"cpu"`` — the size of the CPU experiment in README.md: width 128, K = 256 codes of dim 128, scene encoder with
+  16 base channels (the patch stem's 64 features per 8 x 8 patch: lossless; results/stem-*.json, measured with
+  stem_compare.py, against the 4 channels this size had with the conv stem) and 32-d token features, batch 16,
+  Adam lr 2e-4, CPU_STEPS steps: a few minutes on 2 cores (bench_tokenizer.py). The variant-defining fields
+  (cue type, grid size and radius, fusion) are the paper's.
 * ``"tiny"`` — a few steps at toy width for tests and smoke runs (seconds on a CPU).
 
 ``data.path`` defaults to ``demo_out/world`` (the world ``scemos demo`` writes); pass
@@ -49,7 +50,7 @@ _SIZES = {
         "eval_batch": 128,
     },
     "cpu": {
-        "model": {"width": 128, "codebook_size": 256, "code_dim": 128, "scene_channels": 4, "scene_dim": 32},
+        "model": {"width": 128, "codebook_size": 256, "code_dim": 128, "scene_channels": 16, "scene_dim": 32},
         "optim": {"lr": 2e-4},
         "train": {"steps": CPU_STEPS, "batch_size": 16, "log_every": 100, "ckpt_every": 500},
         "eval_batch": 64,
