@@ -113,6 +113,20 @@ def tables(results: Path) -> str:
             out.append(f"| {r['label']} | {r['planner_step']} | {acc['train']:.3f} | {acc['val']:.3f} | "
                        f"{acc['test']:.3f} | {r['splits']['train']['windows']} |")  # fmt: skip
         out.append("")
+        goal = [r for r in tf if "goal_error_m" in r["splits"]["train"]]
+        if goal:
+            out.append("**The goal head's error** (m; mean distance between the predicted and the true body-frame "
+                       "position of the target at the window start, teacher-forced windows with a target), against "
+                       "always predicting the training windows' mean goal:")  # fmt: skip
+            out.append("")
+            out.append("| planner | step | train | val | test |")
+            out.append("|---|---|---|---|---|")
+            for r in goal:
+                sp = r["splits"]
+                cells = [f"{sp[k]['goal_error_m']:.2f} (constant {sp[k]['goal_error_constant_m']:.2f})"
+                         for k in ("train", "val", "test")]  # fmt: skip
+                out.append(f"| {r['label']} | {r['planner_step']} | " + " | ".join(cells) + " |")
+            out.append("")
     sweep = sorted((_load(p) for p in results.glob("sweep-*.json")), key=lambda r: (r["name"], r["guidance"]))
     if sweep:
         out.append("**Guidance scale** (`scemos eval generation --guidance S`, greedy decoding):")
