@@ -92,7 +92,7 @@ print(f"world at {ds.root}: {len(ds.scenes)} rooms, {ds.num_frames} frames")
 # finished) a run already there. Overrides are the command line's `--config.key=value`.
 
 # %%
-from scemos_jax.training.logging import read_metrics
+from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.tokenizer_run import train_tokenizer_main
 
 WORKDIR = OUT / "tokenizer"

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from scemos_jax.io import atomic_path
+from scemos_jax.fileio import atomic_path
 from scemos_jax.rotations import quat_to_matrix
 from scemos_jax.skeleton import JOINT_NAMES, PARENTS, REST_OFFSETS
 

@@ -64,7 +64,7 @@ def cmd_data_show(args) -> int:
     if out.suffix.lower() == ".gif":
         viz.animate(mesh, meta, pos, out, every=args.every, caption=f"{seq.id} ({seq.scene})")
     elif out.suffix.lower() == ".png":
-        from scemos_jax.io import atomic_path
+        from scemos_jax.fileio import atomic_path
 
         with atomic_path(out, ".png") as tmp:
             viz.top_view(mesh, meta, pos).save(tmp, format="PNG")

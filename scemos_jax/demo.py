@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scemos_jax.io import write_bytes, write_json
+from scemos_jax.fileio import write_bytes, write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +62,7 @@ def _log(msg: str) -> None:
 
 
 def _last_metrics(workdir: Path) -> dict:
-    from scemos_jax.training.logging import read_metrics
+    from scemos_jax.training.metrics_log import read_metrics
 
     recs = read_metrics(workdir / "logs")
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in recs[-1].items()} if recs else {}

@@ -235,7 +235,7 @@ class GenerationResult:
         from PIL import Image
 
         from scemos_jax import bvh, viz
-        from scemos_jax.io import atomic_path, write_json, write_npz
+        from scemos_jax.fileio import atomic_path, write_json, write_npz
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)

@@ -159,7 +159,7 @@ def animate(mesh, meta, positions: np.ndarray, out: str | Path, *, fps: int = 20
         im = bg.copy()
         draw_skeleton(im, cam, positions[t], color=(200, 30, 30), width=3)
         frames.append(im.quantize(colors=128, method=Image.Quantize.MEDIANCUT))
-    from scemos_jax.io import atomic_path
+    from scemos_jax.fileio import atomic_path
 
     with atomic_path(out, ".gif") as tmp:
         frames[0].save(

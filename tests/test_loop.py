@@ -14,7 +14,6 @@ from tiny_stage import TinyStage, persistent_compile_cache, tiny_context
 from scemos_jax.config import ConfigError, base_config
 from scemos_jax.data.windows import WindowLoader
 from scemos_jax.training.checkpoint import Checkpointer, abstract_like
-from scemos_jax.training.logging import read_metrics
 from scemos_jax.training.loop import (
     CHECKPOINT_DIR,
     CONFIG_FILE,
@@ -25,6 +24,7 @@ from scemos_jax.training.loop import (
     train,
     train_main,
 )
+from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.sharding import make_mesh, replicated_sharding
 
 BATCH = 4

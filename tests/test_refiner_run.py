@@ -14,8 +14,8 @@ from scemos_jax import cli, motion
 from scemos_jax.config import ConfigError, config_to_json, load_config
 from scemos_jax.data.windows import WindowLoader
 from scemos_jax.models.refiner import RefinerConfig
-from scemos_jax.training.logging import read_metrics
 from scemos_jax.training.loop import CONFIG_FILE, LOG_DIR
+from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.refiner_run import load_refiner, make_stage, optim_config, refiner_config, train_refiner_main
 from scemos_jax.training.restore import checkpoint_steps
 from scemos_jax.training.tokenizer_run import normalizer_id

@@ -7,8 +7,8 @@ from helpers import write_walk_dataset
 from tiny_stage import TinyStage, persistent_compile_cache, tiny_context
 
 from scemos_jax.data.windows import WindowLoader
-from scemos_jax.training.logging import read_metrics
 from scemos_jax.training.loop import LOG_DIR, train
+from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.sharding import DATA_AXIS, make_mesh, replicate, shard_batch
 
 

@@ -19,7 +19,7 @@ from scemos_jax.models.tokenizer import ABLATIONS
 from scemos_jax.scene.occupancy import OccupancyGrid, OccupancyStack
 from scemos_jax.scene.raster import HeightRaster, RasterStack, dataset_rasters
 from scemos_jax.training.checkpoint import Checkpointer
-from scemos_jax.training.logging import read_metrics
+from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.tokenizer_run import (
     identity_normalizer,
     make_stage,

@@ -22,7 +22,7 @@ KEYS = ("goal_accuracy", "goal_accuracy_object", "direction_cosine", "scene_viol
 
 
 def main(argv=None) -> int:
-    from scemos_jax import io
+    from scemos_jax import fileio
     from scemos_jax.evaluation.generation_eval import evaluate_generation
     from scemos_jax.generation import Generator
     from scemos_jax.training.planner_run import load_planner
@@ -51,7 +51,7 @@ def main(argv=None) -> int:
         print(
             f"step {step}: " + ", ".join(f"{k} {points[-1][k]}" for k in KEYS) + f" ({time.perf_counter() - t:.0f} s)"
         )
-    io.write_json(args.out, {"run": str(args.run), "label": args.label or args.run.name, "heading": args.heading,
+    fileio.write_json(args.out, {"run": str(args.run), "label": args.label or args.run.name, "heading": args.heading,
                              "seed": args.seed, "dataset": str(base.dataset.root), "points": points})  # fmt: skip
     return 0
 

@@ -25,7 +25,7 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from scemos_jax import io
+    from scemos_jax import fileio
     from scemos_jax.data.format import load_dataset
     from scemos_jax.data.planner_data import PlannerLoader
     from scemos_jax.training.loop import array_fields
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
             mean_goal = goals.mean(0) if mean_goal is None else mean_goal  # the train split comes first
             out["splits"][split]["goal_error_constant_m"] = float(np.linalg.norm(goals - mean_goal, axis=1).mean())
         print(split, out["splits"][split])
-    io.write_json(args.out, out)
+    fileio.write_json(args.out, out)
     return 0
 
 

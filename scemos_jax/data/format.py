@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scemos_jax import io
+from scemos_jax import fileio
 from scemos_jax.data.errors import DatasetError
 from scemos_jax.data.windows import compute_normalizer, window_index
 from scemos_jax.motion import FEATURE_DIM, FPS, Normalizer
@@ -425,7 +425,7 @@ class DatasetWriter:
             "scenes": [e for e, *_ in self._scenes],
             "sequences": seqs,
         }
-        with io.atomic_dir(self.path, overwrite=self.overwrite) as tmp:
+        with fileio.atomic_dir(self.path, overwrite=self.overwrite) as tmp:
             (tmp / "scenes").mkdir()
             for _, meta, mesh, suffix in self._scenes:
                 target = tmp / "scenes" / f"{meta.id}{suffix}"
@@ -433,16 +433,16 @@ class DatasetWriter:
                     target.write_bytes(mesh)
                 else:
                     shutil.copyfile(mesh, target)
-                io.write_json(tmp / "scenes" / f"{meta.id}.json", meta.to_json())
+                fileio.write_json(tmp / "scenes" / f"{meta.id}.json", meta.to_json())
             (tmp / "arrays").mkdir()
             for name, (shape, dtype) in ARRAYS.items():
                 parts = [p.arrays[name] for p in self._seqs]
                 arr = np.concatenate(parts, axis=0) if parts else np.zeros((0, *shape), dtype)
                 np.save(tmp / "arrays" / f"{name}.npy", arr.astype(dtype), allow_pickle=False)
-            io.write_json(tmp / "dataset.json", index)
+            fileio.write_json(tmp / "dataset.json", index)
             ds = load_dataset(tmp, require_stats=False)
             norm = compute_normalizer(ds, STATS_WINDOW, STATS_STRIDE, progress=progress)
-            io.write_npz(tmp / "stats.npz", mean=norm.mean, std=norm.std)
+            fileio.write_npz(tmp / "stats.npz", mean=norm.mean, std=norm.std)
         return load_dataset(self.path)
 
 

@@ -57,7 +57,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from scemos_jax import io
+from scemos_jax import fileio
 from scemos_jax.data.segments import motion_features, normalize_masked, pad_motion, segment_index
 from scemos_jax.data.windows import WINDOW
 from scemos_jax.evaluation import generation_metrics as gm
@@ -338,9 +338,9 @@ def eval_generation_main(run, evaluator, out, *, split="test", samples=None, see
                                  refine=refine, guidance=guidance, name=name, progress=progress,
                                  oracle=oracle)  # fmt: skip
     out = Path(out)
-    io.write_json(out, record)
+    fileio.write_json(out, record)
     table = markdown_header() + "\n" + markdown_rows(record) + "\n"
-    io.write_bytes(out.with_suffix(".md"), table.encode())
+    fileio.write_bytes(out.with_suffix(".md"), table.encode())
     print(f"{record['name']} on {split} ({record['num_samples']} annotations, {heading} headings, "
           f"refine={record['refine']}) in {record['seconds']} s:")  # fmt: skip
     print(table, end="")

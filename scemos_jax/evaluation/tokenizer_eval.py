@@ -45,7 +45,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from scemos_jax import io, motion
+from scemos_jax import fileio, motion
 from scemos_jax.config import ConfigError
 from scemos_jax.evaluation import metrics
 from scemos_jax.models.tokenizer import denormalize
@@ -288,7 +288,7 @@ def evaluate_tokenizer(
         "seconds": time.perf_counter() - t0,
     }
     if write:
-        io.write_json(eval_path(workdir, split, refiner is not None, horizontal), record)
+        fileio.write_json(eval_path(workdir, split, refiner is not None, horizontal), record)
     return record
 
 

@@ -38,7 +38,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from scemos_jax.data.format import Dataset
-from scemos_jax.io import write_json, write_npy, write_npz
+from scemos_jax.fileio import write_json, write_npy, write_npz
 
 VIEW_CELL = 0.5
 CHUNK = 32  # views per resumable chunk
@@ -319,7 +319,7 @@ def find_text_cache(ds: Dataset, encoder_id: str | None = None) -> TextCache:
 def _save_png(path: Path, img: np.ndarray) -> None:
     from PIL import Image
 
-    from scemos_jax.io import atomic_path
+    from scemos_jax.fileio import atomic_path
 
     with atomic_path(path, ".png") as tmp:
         Image.fromarray(img).save(tmp, format="PNG")

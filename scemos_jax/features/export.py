@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scemos_jax import io
+from scemos_jax import fileio
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +122,7 @@ def export_dinov2(hf_dir, out, image_size: int = 98, *, tol: float = TOLERANCE, 
             return self.m(pixel_values=pixel_values).last_hidden_state
 
     wrapper = Wrapper(model).eval()  # .eval() on the wrapper itself, or dropout stays on in the export
-    with io.atomic_path(out, ".onnx") as tmp:
+    with fileio.atomic_path(out, ".onnx") as tmp:
         with _quiet_export(torch):
             torch.onnx.export(
                 wrapper, (x,), str(tmp), input_names=["pixel_values"], output_names=["last_hidden_state"],
@@ -166,7 +166,7 @@ def export_t5(hf_dir, out, max_length: int = 32, *, tol: float = TOLERANCE, seed
     wrapper = Wrapper(model).eval()
     tok_src = hf_dir / "tokenizer.json"
     tok_out = out.with_suffix(".tokenizer.json")
-    with io.atomic_path(out, ".onnx") as tmp:
+    with fileio.atomic_path(out, ".onnx") as tmp:
         with _quiet_export(torch):
             torch.onnx.export(
                 wrapper, (ids, mask), str(tmp), input_names=["input_ids", "attention_mask"],
@@ -180,7 +180,7 @@ def export_t5(hf_dir, out, max_length: int = 32, *, tol: float = TOLERANCE, seed
         _add_metadata(tmp, {"scemos.kind": "t5", "scemos.name": f"t5-{hf_dir.name}", "scemos.max_length": max_length})
         diff = _compare(tmp, {"input_ids": ids.numpy(), "attention_mask": mask.numpy()}, reference, tol, hf_dir)
         if tok_src.is_file():
-            with io.atomic_path(tok_out, ".json") as tok_tmp:
+            with fileio.atomic_path(tok_out, ".json") as tok_tmp:
                 shutil.copyfile(tok_src, tok_tmp)
         else:
             log.warning("%s has no tokenizer.json; pass one to make_text_encoder(%s, tokenizer=...)", hf_dir, out)

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from scemos_jax import io
+from scemos_jax import fileio
 from scemos_jax.scene.mesh import mesh_bounds
 from scemos_jax.scene.meta import SceneMeta
 from scemos_jax.scene.raster import raycast_down
@@ -458,6 +458,6 @@ def show_bev(dataset_dir, scene_id: str, at_xz, out_png, **opts) -> np.ndarray:
     meta = ds.scene_meta(scene_id)
     mesh = load_scene_mesh(ds.scene_mesh_path(scene_id))
     img = render_bev(mesh, meta, at_xz, **opts)
-    with io.atomic_path(out_png, ".png") as tmp:
+    with fileio.atomic_path(out_png, ".png") as tmp:
         Image.fromarray(img).save(tmp, format="PNG")
     return img

@@ -40,7 +40,7 @@ import trimesh
 from flax import struct
 from tqdm.auto import tqdm
 
-from scemos_jax import io
+from scemos_jax import fileio
 from scemos_jax.scene.heightmap import heightmap_points
 from scemos_jax.scene.mesh import SceneMeshError, check_finite, load_scene_mesh, mesh_bounds
 from scemos_jax.scene.raster import file_digest
@@ -96,7 +96,7 @@ class OccupancyGrid:
 
     def save(self, path: str | os.PathLike) -> None:
         """Writes the grid to ``path`` (.npz, bit-packed) atomically."""
-        io.write_npz(
+        fileio.write_npz(
             path,
             version=np.asarray(OCCUPANCY_VERSION, np.int64),
             shape=np.asarray(self.occ.shape, np.int64),

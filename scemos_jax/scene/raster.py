@@ -38,7 +38,7 @@ import trimesh
 from flax import struct
 from tqdm.auto import tqdm
 
-from scemos_jax import io
+from scemos_jax import fileio
 from scemos_jax.scene.mesh import SceneMeshError, check_finite, load_scene_mesh, mesh_bounds
 
 RASTER_VERSION = 1
@@ -107,7 +107,7 @@ class HeightRaster:
 
     def save(self, path: str | os.PathLike) -> None:
         """Writes the raster to ``path`` (.npz) atomically."""
-        io.write_npz(
+        fileio.write_npz(
             path,
             version=np.asarray(RASTER_VERSION, np.int64),
             heights=np.asarray(self.heights, np.float32),

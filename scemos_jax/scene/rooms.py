@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from scemos_jax.io import write_bytes, write_json
+from scemos_jax.fileio import write_bytes, write_json
 from scemos_jax.scene import navigation
 from scemos_jax.scene.furniture import (  # noqa: F401  (scene_boxes: importable from here as before)
     FURNITURE_LABELS,

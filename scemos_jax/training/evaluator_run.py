@@ -34,7 +34,7 @@ import numpy as np
 from ml_collections import ConfigDict
 from tqdm.auto import tqdm
 
-from scemos_jax import io
+from scemos_jax import fileio
 from scemos_jax.config import ConfigError
 from scemos_jax.data.segments import SegmentLoader, normalize_masked, segment_features, segment_index
 from scemos_jax.features.cache import CacheError, find_text_cache
@@ -195,7 +195,7 @@ def evaluate_evaluator(workdir: str | Path, split: str = "test", *, seed: int = 
         "value"
     ]
     if write:
-        io.write_json(eval_path(workdir, split), record)
+        fileio.write_json(eval_path(workdir, split), record)
     return record
 
 

@@ -12,7 +12,7 @@ What it guarantees:
   is written after it, so the latest one on disk is the last finite state.
 - Metrics are accumulated on the device and fetched every ``log_every`` steps (and at checkpoints), the only
   host syncs of the loop; they are averaged over the steps since the last log and written to TensorBoard and
-  ``metrics.jsonl`` (scemos_jax.training.logging) with a tqdm bar showing steps/s and the loss.
+  ``metrics.jsonl`` (scemos_jax.training.metrics_log) with a tqdm bar showing steps/s and the loss.
 
 Workdir layout: ``config.json`` (the run's config, written at start), ``checkpoints/<step>/``, ``logs/``
 (``metrics.jsonl`` and TensorBoard event files).
@@ -38,7 +38,7 @@ from jax import lax
 from ml_collections import ConfigDict
 from tqdm.auto import tqdm
 
-from scemos_jax import io
+from scemos_jax import fileio
 from scemos_jax.config import (
     ConfigError,
     base_config,
@@ -50,7 +50,7 @@ from scemos_jax.config import (
     load_config_json,
 )
 from scemos_jax.training.checkpoint import Checkpointer, abstract_like
-from scemos_jax.training.logging import MetricWriter
+from scemos_jax.training.metrics_log import MetricWriter
 from scemos_jax.training.sharding import batch_sharding, make_mesh, replicate, replicated_sharding, shard_batch
 from scemos_jax.training.state import Stage, TrainState
 
@@ -77,7 +77,7 @@ def write_paths(workdir: Path, config) -> None:
         value = flat.get(key)
         if value and Path(value).exists():
             rel[key] = os.path.relpath(Path(value).resolve(), Path(workdir).resolve())
-    io.write_json(Path(workdir) / PATHS_FILE, rel)
+    fileio.write_json(Path(workdir) / PATHS_FILE, rel)
 
 
 def relocate_paths(workdir: Path, config) -> None:
@@ -318,7 +318,7 @@ class Trainer:
                         f"(only {', '.join(RESUMABLE_KEYS)} may change)"
                     )
         if self.config is not None:
-            io.write_bytes(cfg_path, config_to_json(self.config).encode())
+            fileio.write_bytes(cfg_path, config_to_json(self.config).encode())
             write_paths(self.workdir, self.config)
         return meta
 

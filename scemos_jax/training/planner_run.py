@@ -44,7 +44,7 @@ import numpy as np
 from ml_collections import ConfigDict
 from tqdm.auto import tqdm
 
-from scemos_jax import io
+from scemos_jax import fileio
 from scemos_jax.config import ConfigError, flatten
 from scemos_jax.data.planner_data import POSE_CHANNELS, PlannerLoader
 from scemos_jax.data.windows import WindowLoader, window_index
@@ -149,7 +149,7 @@ def split_tokens(
         raise ValueError(f"split_tokens: the tokenizer given is at step {int(state.step)}, not {step}")
     codes = encode_windows(stage, state, ds, split, window=window, stride=stride,
                            normalize=bool(config.data.normalize), batch_size=batch_size, progress=progress)  # fmt: skip
-    io.write_npz(
+    fileio.write_npz(
         path, tokens=codes, windows=windows, dataset=np.asarray(str(Path(ds.root).resolve())),
         step=np.asarray(step), normalizer=np.asarray(normalizer_id(dataset_normalizer(config, ds))),
     )  # fmt: skip
@@ -301,7 +301,7 @@ def _write_model_record(workdir: Path, record: dict) -> None:
                 f"tokenizer give now:\n{lines}\nUse a new workdir, or the caches and tokenizer it was trained with"
             )
         return
-    io.write_json(path, record)
+    fileio.write_json(path, record)
 
 
 def make_loader(

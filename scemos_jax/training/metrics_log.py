@@ -16,7 +16,7 @@ import time
 from collections.abc import Mapping
 from pathlib import Path
 
-from scemos_jax import io
+from scemos_jax import fileio
 
 METRICS_FILE = "metrics.jsonl"
 
@@ -46,7 +46,7 @@ def _repair(path: Path, keep_through_step: int | None) -> None:
     if keep_through_step is not None:
         keep = [ln for ln in keep if json.loads(ln).get("step", -1) <= keep_through_step]
     if len(keep) != len(lines):
-        io.write_bytes(path, b"".join(keep))
+        fileio.write_bytes(path, b"".join(keep))
 
 
 def _summary_writer_class():
