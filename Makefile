@@ -41,10 +41,11 @@ demo: $(STAMP) system
 
 test: $(EXPORT_STAMP) system
 	$(BIN)/ruff check -q .
-	$(BIN)/pytest -q -n 2 $(PYTEST_ARGS)
+	$(BIN)/pytest -q -n 2 --dist loadfile $(PYTEST_ARGS)
 
+# The unit tier: data, geometry, scene cues, features, metrics (the model and training modules are marked slow)
 test-fast: $(STAMP)
-	$(BIN)/pytest -q -n 2 -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/pytest -q -n 2 --dist loadfile -m "not slow" $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

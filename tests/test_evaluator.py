@@ -22,6 +22,8 @@ from scemos_jax.training.evaluator_run import (
     train_evaluator_main,
 )
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 CONFIG = "experiments/evaluator/default.py:tiny"
 
 

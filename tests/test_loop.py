@@ -27,6 +27,8 @@ from scemos_jax.training.loop import (
 from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.sharding import make_mesh, replicated_sharding
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 BATCH = 4
 
 

@@ -23,6 +23,8 @@ from scemos_jax.training.planner_stage import (
     random_planner_batch,
 )
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 B, S = 3, 7
 
 

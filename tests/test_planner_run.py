@@ -36,6 +36,8 @@ from scemos_jax.training.planner_stage import planner_batch_spec
 from scemos_jax.training.restore import checkpoint_steps, load_tokenizer
 from scemos_jax.training.tokenizer_run import train_tokenizer_main
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 ROOT = Path(__file__).resolve().parents[1]
 PLANNER_CFG = str(ROOT / "experiments/planner/default.py")
 TOKENIZER_CFG = str(ROOT / "experiments/tokenizer/a1_no_scene.py:tiny")  # no scene CNN: compiles fastest

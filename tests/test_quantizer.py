@@ -9,6 +9,8 @@ import pytest
 
 from scemos_jax.models.quantizer import VectorQuantizer
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 
 def make(k=4, d=2, **kw):
     vq = VectorQuantizer(k, d, **kw)

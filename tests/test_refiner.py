@@ -22,6 +22,8 @@ from scemos_jax.skeleton import ANKLE_HEIGHT, FOOT_JOINTS, JOINT, NUM_JOINTS, fo
 from scemos_jax.training.planner_stage import OptimConfig
 from scemos_jax.training.refiner_stage import RefinerStage, refiner_context
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 
 def planted_walk(num_frames, *, freq=0.9, amp=0.35, turn=0.0, heading=0.0, start=(0.0, 0.0), seed=0):
     """A walk whose stance ankle is planted: the root moves exactly opposite to the stance ankle's motion

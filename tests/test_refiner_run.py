@@ -20,6 +20,8 @@ from scemos_jax.training.refiner_run import load_refiner, make_stage, optim_conf
 from scemos_jax.training.restore import checkpoint_steps
 from scemos_jax.training.tokenizer_run import normalizer_id
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 ROOT = Path(__file__).resolve().parents[1]
 REFINER_CFG = str(ROOT / "experiments/refiner/default.py")
 TOKENIZER_CFG = str(ROOT / "experiments/tokenizer/ours.py:tiny")

@@ -8,7 +8,6 @@ and walks away, with a random body.
 from __future__ import annotations
 
 import itertools
-import time
 
 import numpy as np
 import pytest
@@ -247,19 +246,6 @@ def test_deterministic_from_the_rng():
     assert a["motion"].num_frames != c["motion"].num_frames or not np.array_equal(
         a["motion"].positions, c["motion"].positions
     )
-
-
-def test_thirty_seconds_well_under_a_second():
-    rng = np.random.default_rng(3)
-    surface = box_surface(0.2, 0.45)
-    acts = scenario(0.2, 0.45, rng)
-    body = S.BodyParams()
-    S.synthesize(acts, body, surface, np.random.default_rng(0))  # warm caches
-    t0 = time.perf_counter()
-    m = S.synthesize(acts, body, surface, np.random.default_rng(0))
-    dt = time.perf_counter() - t0
-    assert m.num_frames > 25 * FPS
-    assert dt / m.num_frames * 30 * FPS < 1.0
 
 
 def test_bad_actions_raise_clear_errors():

@@ -21,6 +21,8 @@ from scemos_jax.models.tokenizer import (
     tokenizer_loss,
 )
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 TINY = dict(width=32, codebook_size=32, code_dim=16, depth=1, scene_channels=4, scene_dim=8, attn_heads=2)
 B = 2
 

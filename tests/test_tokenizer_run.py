@@ -29,6 +29,8 @@ from scemos_jax.training.tokenizer_run import (
 )
 from scemos_jax.training.tokenizer_stage import TokenizerStage
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 EXP = Path(__file__).resolve().parents[1] / "experiments" / "tokenizer"
 FILES = {
     "ours": "full", "a1_no_scene": "A1", "a2a_grid16": "A2a", "a2b_grid64": "A2b", "a3_voxels": "A3",

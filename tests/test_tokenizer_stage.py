@@ -16,6 +16,8 @@ from scemos_jax.scene.occupancy import OccupancyGrid, OccupancyStack
 from scemos_jax.scene.raster import HeightRaster, RasterStack
 from scemos_jax.training.tokenizer_stage import OptimConfig, TokenizerStage, _mpjpe_mm
 
+pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
+
 TINY = dict(width=32, codebook_size=32, code_dim=16, depth=1, scene_channels=4, scene_dim=8, heightmap_grid=8)
 
 
