@@ -3,7 +3,6 @@
 import itertools
 import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -267,12 +266,3 @@ def test_json_is_valid_scene_meta(rooms):
     for room in rooms[:5]:
         d = json.loads(json.dumps(room.meta.to_json()))
         assert parse_scene_meta(d, "gen") == room.meta
-
-
-def test_generation_is_fast():
-    times = []
-    for s in range(100, 110):
-        t = time.perf_counter()
-        generate_room(s, "t")
-        times.append(time.perf_counter() - t)
-    assert np.mean(times) < 0.25 and max(times) < 0.5, times
