@@ -246,7 +246,9 @@ def _markdown(r: dict) -> str:
 # experiments/generation/README.md (more rooms, the ego view, longer planner training; about 2 hours).
 SIZES = {
     "demo": DemoConfig(),
-    "cpu": DemoConfig(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500),
+    # the goal head: goal accuracy 0.159 against 0.114 without it on this size's world (experiments/generation)
+    "cpu": DemoConfig(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500,
+                      goal_weight=1.0),
 }
 
 __all__ = ["SIZES", "DemoConfig", "run_demo"]
