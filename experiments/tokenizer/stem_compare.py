@@ -2,13 +2,14 @@
 the patch stem ("patch", 4 x 4 patches embedded by a dense layer), same seeds, same world, `:cpu` size.
 
     python experiments/tokenizer/stem_compare.py --world WORLD [--runs runs/stems] [--seeds 0,1]   # train + eval
-    python experiments/tokenizer/stem_compare.py --table                                             # table only
+    python experiments/tokenizer/stem_compare.py --table [--readme]   # the table only [written into README.md]
 
 Each variant is ``experiments/tokenizer/ours.py:cpu`` (1,000 steps) with the overrides of ``VARIANTS``; a
 finished run or evaluation is skipped, an interrupted one resumes. The test-split metrics (all windows and the
 interaction windows: sitting down, seated, standing up, stepping) are copied to
 ``experiments/tokenizer/results/stem-<variant>-s<seed>.json``, and ``--table`` prints the markdown table of
-their means over seeds from those committed files.
+their means over seeds from those committed files (``--readme``: also into experiments/tokenizer/README.md,
+between ``<!-- stems:start -->`` and ``<!-- stems:end -->``).
 """
 
 from __future__ import annotations
@@ -66,7 +67,9 @@ def table(results: Path = RESULTS) -> str:
             vals = [r[group][key] for r in rs if r.get(group)]
             return sum(vals) / len(vals)
 
-        cells = [f"{mean('all', k):.3g} / {mean('interaction', k):.3g}" for k, _ in COLUMNS]
+        fmt = {"contact": ".3f"}
+        cells = [f"{mean('all', k):{fmt.get(k, '.1f')}} / {mean('interaction', k):{fmt.get(k, '.1f')}}"
+                 for k, _ in COLUMNS]  # fmt: skip
         lines.append(f"| {variant} | {','.join(str(r['seed']) for r in rs)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -78,6 +81,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--table", action="store_true", help="only print the table of the committed results")
+    ap.add_argument("--readme", action="store_true", help="also write the table into experiments/tokenizer/README.md")
     args = ap.parse_args(argv)
     if not args.table:
         if args.world is None:
@@ -85,7 +89,13 @@ def main(argv=None) -> int:
         for variant in args.variants.split(","):
             for seed in (int(s) for s in args.seeds.split(",")):
                 collect(run(args.world.resolve(), args.runs, variant, seed), variant, seed)
-    print(table())
+    text = table()
+    print(text)
+    if args.readme:
+        readme = ROOT / "experiments" / "tokenizer" / "README.md"
+        start, end = "<!-- stems:start -->", "<!-- stems:end -->"
+        head, rest = readme.read_text().split(start, 1)
+        readme.write_text(f"{head}{start}\n{text}\n{end}{rest.split(end, 1)[1]}")
     return 0
 
 
