@@ -5,7 +5,7 @@
 Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
 ``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]), ``curve-*.json`` (curves.py) and
 ``teacher-forced-*.json`` (teacher_forced.py), ``sweep-*.json`` (evaluations at other guidance scales)
-and ``recipe-cpu[-goal]-<gt|random>.json`` (the eval of ``scemos demo --size cpu [--goal-weight 1]``), and
+and ``recipe-cpu[-goal|-goal4]-<gt|random>.json`` (``scemos demo --size cpu --goal-weight 0|1|4``), and
 rewrites the block between ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of
 experiments/generation/README.md. ``--check`` exits 1
 when the README's block is not what the results give.
@@ -26,7 +26,8 @@ from experiments.generation.pipeline import ROWS as PIPELINE_ROWS  # noqa: E402
 ROWS = (*PIPELINE_ROWS, "oracle")  # the pipeline's rows, then its true-token ceiling
 START, END = "<!-- tables:start -->", "<!-- tables:end -->"
 # the CPU recipe's evaluations: (row label, file stem of <stem>-<gt|random>.json)
-RECIPES = (("recipe", "recipe-cpu"), ("recipe + goal head", "recipe-cpu-goal"))
+RECIPES = (("recipe (goal weight 0)", "recipe-cpu"), ("recipe + goal head (weight 1)", "recipe-cpu-goal"),
+           ("recipe + goal head (weight 4)", "recipe-cpu-goal4"))
 
 
 def _load(path: Path):
