@@ -28,10 +28,14 @@ $(STAMP): requirements.lock pyproject.toml Makefile
 	$(BIN)/pip install -q --no-deps -e .
 	touch $@
 
-# The exporter extra: torch (CPU build) + transformers, used by `scemos encoders export` and its tests.
+# The exporter extra: torch (CPU build) + transformers, used by `scemos encoders export` and its tests. Optional:
+# where the package index does not serve the pinned CPU build of torch, `make test` goes on without it and the
+# exporter tests are skipped (PyTorch's CPU index serves it: pip install -r requirements-export.lock
+# --extra-index-url https://download.pytorch.org/whl/cpu).
 $(EXPORT_STAMP): $(STAMP) requirements-export.lock
-	$(BIN)/pip install -q -r requirements-export.lock
-	touch $@
+	@if $(BIN)/pip install -q -r requirements-export.lock; then touch $@; else echo "note: the exporter extra" \
+		"(requirements-export.lock) could not be installed from this package index; its tests will be skipped." \
+		"PyTorch's CPU index serves it: --extra-index-url https://download.pytorch.org/whl/cpu" >&2; fi
 
 system:
 	@bash scripts/install_system_deps.sh
