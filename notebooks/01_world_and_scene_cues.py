@@ -26,32 +26,15 @@
 # `notebook_out/01_world_and_scene_cues/` under the current folder).
 
 # %%
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
 
-OUT = Path(os.environ.get("SCEMOS_NOTEBOOK_OUT") or Path.cwd() / "notebook_out" / "01_world_and_scene_cues")
-OUT.mkdir(parents=True, exist_ok=True)
+from nbutil import output_dir, show, tiny_world
+
+OUT = output_dir("01_world_and_scene_cues")
 T0 = time.perf_counter()
-
-
-def show(img: Image.Image, name: str) -> Path:
-    """Saves ``img`` as ``OUT/name`` and displays it when running under IPython."""
-    path = OUT / name
-    img.save(path)
-    try:
-        from IPython import get_ipython
-        from IPython.display import display
-
-        if get_ipython() is not None:
-            display(img)
-    except ImportError:
-        pass
-    print(f"wrote {path}")
-    return path
 
 
 # %% [markdown]
@@ -62,14 +45,9 @@ def show(img: Image.Image, name: str) -> Path:
 
 # %%
 from scemos_jax.cli import main as scemos
-from scemos_jax.data.format import DatasetError, dataset_summary, load_dataset
-from scemos_jax.data.world import WorldConfig, build_world
+from scemos_jax.data.format import dataset_summary
 
-try:
-    ds = load_dataset(OUT / "world")
-except DatasetError:
-    ds = build_world(OUT / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8, 10)), seed=0,
-                     overwrite=True, progress=False)
+ds = tiny_world(OUT)
 scemos(["data", "info", str(ds.root)])  # the same table as `scemos data info DIR`
 summary = dataset_summary(ds)
 print("windows per split:", {split: row["windows"] for split, row in summary.items()})
@@ -116,7 +94,7 @@ cam = bev.view_camera(mesh, meta, at, resolution=96)
 img = bev.render_bev(mesh, meta, at, camera=cam, resolution=96, spp=8)
 print(f"BEV: {img.shape} rendered with {bev.select_variant()} in {time.perf_counter() - t:.1f} s, camera at "
       f"{np.round(cam.origin, 2).tolist()} looking at {np.round(cam.target, 2).tolist()}")
-show(Image.fromarray(img).resize((288, 288), Image.Resampling.NEAREST), "bev.png")
+show(Image.fromarray(img).resize((288, 288), Image.Resampling.NEAREST), OUT / "bev.png")
 
 # %% [markdown]
 # ## The tokenizer's scene cue: height raster and local heightmaps
@@ -187,7 +165,7 @@ for n, ((kind, f), m) in enumerate(zip(picks, maps)):
     y = n * (TILE + 20)
     canvas.paste(Image.fromarray(grey).resize((TILE, TILE), Image.Resampling.NEAREST), (SIZE + 10, y + 16))
     ImageDraw.Draw(canvas).text((SIZE + 10, y + 2), f"{n + 1}: {kind} (t={f})", fill=(0, 0, 0))
-show(canvas, "top_view_heightmaps.png")
+show(canvas, OUT / "top_view_heightmaps.png")
 for n, m in enumerate(maps):
     Image.fromarray((np.clip(np.flip(m, (0, 1)), 0, 1) * 255).astype(np.uint8)).save(OUT / f"heightmap_{n}.png")
 print(f"done in {time.perf_counter() - T0:.1f} s")

@@ -24,46 +24,15 @@
 # always written to `$SCEMOS_NOTEBOOK_OUT` (default `notebook_out/02_tokenizer/` under the current folder).
 
 # %%
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
 
-OUT = Path(os.environ.get("SCEMOS_NOTEBOOK_OUT") or Path.cwd() / "notebook_out" / "02_tokenizer")
-OUT.mkdir(parents=True, exist_ok=True)
+from nbutil import output_dir, repo_root, show, tiny_world
+
+OUT = output_dir("02_tokenizer")
 T0 = time.perf_counter()
-
-
-def repo_root() -> Path:
-    """The repository (the folder holding ``experiments/``): from this file (a script), else from the installed
-    package (an editable install) or the current folder and its parents (Jupyter opened in the checkout)."""
-    import scemos_jax
-
-    here = [Path(__file__).resolve().parents[1]] if "__file__" in globals() else []  # no __file__ in Jupyter
-    for root in [*here, Path(scemos_jax.__file__).resolve().parents[1], Path.cwd(), *Path.cwd().parents]:
-        if (root / "experiments" / "tokenizer" / "ours.py").is_file():
-            return root
-    raise FileNotFoundError("experiments/ not found: run this from the scemos_jax checkout")
-
-
-def show(img: Image.Image, name: str) -> Path:
-    """Saves ``img`` as ``OUT/name`` and displays it when running under IPython."""
-    path = OUT / name
-    img.save(path)
-    try:
-        from IPython import get_ipython
-        from IPython.display import display
-
-        if get_ipython() is not None:
-            display(img)
-    except ImportError:
-        pass
-    print(f"wrote {path}")
-    return path
-
-
 REPO = repo_root()
 
 # %% [markdown]
@@ -74,14 +43,7 @@ REPO = repo_root()
 # it needs no `prepare` step.
 
 # %%
-from scemos_jax.data.format import DatasetError, load_dataset
-from scemos_jax.data.world import WorldConfig, build_world
-
-try:
-    ds = load_dataset(OUT / "world")
-except DatasetError:
-    ds = build_world(OUT / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8, 10)), seed=0,
-                     overwrite=True, progress=False)
+ds = tiny_world(OUT)
 print(f"world at {ds.root}: {len(ds.scenes)} rooms, {ds.num_frames} frames")
 
 # %% [markdown]
@@ -177,7 +139,7 @@ panels.append(top)
 canvas = Image.new("RGB", (3 * SIZE, SIZE), (255, 255, 255))
 for i, p in enumerate(panels):
     canvas.paste(p, (i * SIZE, 0))
-show(canvas, "reconstruction.png")
+show(canvas, OUT / "reconstruction.png")
 
 # %% [markdown]
 # ## `scemos eval tokenizer` on the test split

@@ -31,37 +31,14 @@
 # reach most of the objects its prompts name (measured in experiments/generation/README.md).
 
 # %%
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 
-OUT = Path(os.environ.get("SCEMOS_NOTEBOOK_OUT") or Path.cwd() / "notebook_out" / "03_generation")
-OUT.mkdir(parents=True, exist_ok=True)
+from nbutil import output_dir, repo_root, show, tiny_world, under_ipython
+
+OUT = output_dir("03_generation")
 T0 = time.perf_counter()
-
-
-def repo_root() -> Path:
-    """The repository (the folder holding ``experiments/``): from this file (a script), else from the installed
-    package (an editable install) or the current folder and its parents (Jupyter opened in the checkout)."""
-    import scemos_jax
-
-    here = [Path(__file__).resolve().parents[1]] if "__file__" in globals() else []  # no __file__ in Jupyter
-    for root in [*here, Path(scemos_jax.__file__).resolve().parents[1], Path.cwd(), *Path.cwd().parents]:
-        if (root / "experiments" / "tokenizer" / "ours.py").is_file():
-            return root
-    raise FileNotFoundError("experiments/ not found: run this from the scemos_jax checkout")
-
-
-def under_ipython() -> bool:
-    try:
-        from IPython import get_ipython
-    except ImportError:
-        return False
-    return get_ipython() is not None
-
-
 REPO = repo_root()
 
 # %% [markdown]
@@ -73,16 +50,10 @@ REPO = repo_root()
 # (`builtin-patchstats`, patch colour statistics) instead of DINOv2.
 
 # %%
-from scemos_jax.data.format import DatasetError, load_dataset
-from scemos_jax.data.world import WorldConfig, build_world
 from scemos_jax.features.cache import prepare
 from scemos_jax.features.encoders import make_image_encoder
 
-try:
-    ds = load_dataset(OUT / "world")
-except DatasetError:
-    ds = build_world(OUT / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8, 10)), seed=0,
-                     overwrite=True, progress=False)
+ds = tiny_world(OUT)
 t = time.perf_counter()
 cues = prepare(ds, image_encoder=make_image_encoder("builtin-patchstats"), render_opts={"resolution": 64, "spp": 4},
                progress=False)
@@ -160,10 +131,7 @@ if under_ipython():
 from scemos_jax import viz
 
 top = viz.top_view(sc.mesh, sc.meta, result.positions, size=480)  # pelvis path blue -> red, a few poses
-top.save(OUT / "generated" / "top_view.png")
-print(f"wrote {OUT / 'generated' / 'top_view.png'}")
-if under_ipython():
-    display(top)
+show(top, OUT / "generated" / "top_view.png")
 start, end = result.positions[0, 0, [0, 2]], result.positions[-1, 0, [0, 2]]
 print(f"start distance to {obj.name}: {distance_to_footprint(obj, start):.3f} m")
 print(f"end distance to {obj.name}: {distance_to_footprint(obj, end):.3f} m")
