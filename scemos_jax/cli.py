@@ -138,6 +138,8 @@ def cmd_eval(args) -> int:
     extra = {}
     if getattr(args, "refiner", None):
         extra = {"refiner": args.refiner, "horizontal": args.refine_mode == "horizontal"}
+    if args.stage == "tokenizer":
+        extra.update(step=args.step, out=args.out)
     fn(args.workdir, args.split, batch_size=args.batch_size, progress=not args.no_progress, **extra)
     return 0
 
@@ -275,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
             )
             q.add_argument("--refine-mode", default="all", choices=("all", "horizontal"),
                            help="the refiner replaces the whole root, or only its ground-plane motion")  # fmt: skip
+            q.add_argument("--step", type=int, default=None, help="the checkpoint to evaluate (default: the latest)")
+            q.add_argument("--out", type=Path, default=None, help="the result JSON (default: eval_<split>.json "
+                           "in the workdir)")  # fmt: skip
         q.set_defaults(func=cmd_eval)
     q = ev.add_parser("generation", help="generate for a split's annotations and score it (paper Tables 1, A.2)")
     q.add_argument("--run", type=Path, required=True, help="folder with tokenizer/, planner/, refiner/ runs")

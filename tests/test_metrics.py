@@ -9,6 +9,7 @@ from scemos_jax.evaluation.metrics import (
     codebook_usage,
     contact_accuracy,
     foot_contact_score,
+    in_walls,
     mpjpe,
     mpjve,
     penetration,
@@ -115,6 +116,32 @@ def test_penetration_under_an_overhang():
     assert penetration(standing(), surface=ceiling)["max_mm"] == pytest.approx(2000.0)  # the 2.5D rule
     # with max_depth, the deeper-than-0.3 m points are taken as free space under an overhang
     assert penetration(standing(), surface=ceiling, max_depth=0.3)["max_mm"] == 0.0
+
+
+def test_penetration_reports_the_walls_apart():
+    """A room 4 x 4 m with 2.5 m walls as columns of the raster: a body drifted into a wall reads ~2.5 m in the
+    whole-body figures but only under `wall_*`; a body sunk 5 cm into the floor only under `scene_*`."""
+    cell = 0.02
+    n = 240  # 4.8 m of raster centred on the origin: the walls are the outer 0.4 m
+    xs = (np.arange(n) - (n - 1) / 2) * cell
+    heights = np.where((np.abs(xs)[None, :] > 2.0) | (np.abs(xs)[:, None] > 2.0), 2.5, 0.0).astype(np.float32)
+    raster = HeightRaster(heights, (float(xs[0]), float(xs[0])), cell, outside=2.5)
+    rect = [((-2.0, -2.0), (2.0, 2.0))]
+    inside, sunk, in_wall = standing(), standing(lift=-0.05), standing(x=2.2)
+    both = np.stack([inside, sunk, in_wall])  # [3, T, J, 3], one scene
+    p = penetration(both, surface=[raster], scene=np.zeros(3, int), walls=rect)
+    assert p["max_mm"] == pytest.approx(2500.0, rel=1e-3)  # the whole body: the wall column
+    assert p["wall_max_mm"] == pytest.approx(2500.0, rel=1e-3)
+    assert p["scene_max_mm"] == pytest.approx(50.0, rel=1e-3)  # the floor and furniture only: the sunk body
+    assert p["scene_mean_mm"] == pytest.approx(50.0 / 3, rel=1e-3)
+    assert p["wall_frames"] == pytest.approx(1 / 3)
+    # per-window scene indices pick each window's rectangle; the margin widens the walls inwards
+    two = [((-2.0, -2.0), (2.0, 2.0)), ((-5.0, -5.0), (5.0, 5.0))]
+    xz = np.array([[[1.99, 0.0]], [[1.99, 0.0]], [[2.1, 0.0]]])
+    np.testing.assert_array_equal(in_walls(xz, two, scene=[0, 1, 1]), [[True], [False], [False]])
+    np.testing.assert_array_equal(in_walls(xz, two, scene=[0, 1, 1], margin=0.0), [[False], [False], [False]])
+    with pytest.raises(ValueError, match="need `scene`"):
+        in_walls(xz, two)
 
 
 def test_codebook_usage():

@@ -170,6 +170,9 @@ def test_tiny_train_resume_and_eval_end_to_end(world, tmp_path, capsys):
     # the position error splits into pose and root path (triangle inequality per joint and frame)
     assert m["mpjpe_mm"] <= m["mpjpe_local_mm"] + m["root_error_mm"] + 1e-6
     assert m["root_height_error_mm"] <= m["root_error_mm"] + 1e-6
+    # the walls apart: the whole body's penetration is the deeper of the floor-and-furniture and the wall parts
+    assert max(m["penetration_scene_max_mm"], m["penetration_wall_max_mm"]) == pytest.approx(m["penetration_max_mm"])
+    assert m["penetration_scene_mean_mm"] <= m["penetration_mean_mm"] + 1e-9 and 0 <= m["wall_frames"] <= 1
     # interaction / locomotion windows partition the split
     parts = rec["breakdown"]
     assert sum(p["num_windows"] for p in parts.values()) == n_test
@@ -183,11 +186,22 @@ def test_tiny_train_resume_and_eval_end_to_end(world, tmp_path, capsys):
     gt = np.asarray(world.positions)[offs[:, None] + np.arange(80)]  # [W, 80, J, 3]
     scene = np.array([world.scene_index[world.sequences[s].scene] for s in win[:, 0]])
     surfaces = dataset_rasters(world, cache_dir=world.root / "cache" / "rasters")
-    pen = metrics.penetration(gt, surfaces, scene)
+    walls = [(world.scene_meta(s).floor_min, world.scene_meta(s).floor_max) for s in world.scene_ids]
+    pen = metrics.penetration(gt, surfaces, scene, walls=walls)
     assert rec["ground_truth"]["penetration_mean_mm"] == pytest.approx(pen["mean_mm"], abs=0.05)
+    assert rec["ground_truth"]["penetration_scene_mean_mm"] == pytest.approx(pen["scene_mean_mm"], abs=0.05)
     assert rec["ground_truth"]["penetration_max_mm"] == pytest.approx(pen["max_mm"], abs=0.1)
     assert rec["ground_truth"]["contact"] == pytest.approx(metrics.foot_contact_score(gt, surfaces, scene), abs=0.01)
     assert rec["ground_truth"]["contact"] > 0.9  # the world's feet touch its surfaces
+
+    # an earlier checkpoint, to a file of its own; the workdir's eval_test.json stays the latest step's
+    assert main(["eval", "tokenizer", "--workdir", str(wd), "--step", "2", "--out", str(tmp_path / "s2.json"),
+                 "--no-progress"]) == 0  # fmt: skip
+    early = json.loads((tmp_path / "s2.json").read_text())
+    assert early["step"] == 2 and early["metrics"]["mpjpe_mm"] != m["mpjpe_mm"]
+    assert json.loads((wd / "eval_test.json").read_text())["step"] == 4
+    assert main(["eval", "tokenizer", "--workdir", str(wd), "--step", "3", "--out", str(tmp_path / "s3.json")]) == 2
+    assert "no checkpoint at step 3" in capsys.readouterr().err
 
     # padding is masked out: another batch size (another padded last batch) gives the same numbers
     other = evaluate_tokenizer(wd, "test", batch_size=3, progress=False, write=False)

@@ -20,7 +20,9 @@ Joint positions are ``[..., T, J, 3]`` arrays in metres (y up, 20 fps), usually 
   frames (frames without penetration count as 0), the max over all frames. This is exact for 2.5D scenes
   (every surface is a top surface, as for floors, steps, boxes, seats); under overhangs (table tops, shelves)
   a body part *below* the top counts as penetrating by the whole height difference: pass ``max_depth`` to
-  treat depths beyond it as free space under an overhang (an approximation either way).
+  treat depths beyond it as free space under an overhang (an approximation either way). The walls are tall
+  columns of the raster, so one window that drifts into a wall reads ~2.5 m: pass ``walls`` (each scene's
+  walkable floor rectangle, :func:`in_walls`) to report the floor and furniture apart from the walls.
 * :func:`codebook_usage` — fraction of codes used at least once, and the perplexity of their usage.
 
 Scene surfaces (``surface``): None (the floor, y = 0), a :class:`~scemos_jax.scene.raster.HeightRaster`, a
@@ -47,6 +49,7 @@ BONE_RADIUS = np.array([BONE_RADIUS_BY_NAME[JOINT_NAMES[j]] for j in range(1, NU
 SOLE_OFFSET = np.array([ANKLE_HEIGHT, ANKLE_HEIGHT, FOOT_HEIGHT, FOOT_HEIGHT], np.float64)  # FOOT_JOINTS order
 
 Surface = None | Callable | Sequence
+WALL_MARGIN = 0.02  # metres: one height-raster cell, where interpolation between a wall and the floor begins
 
 
 def _check_positions(name: str, p) -> np.ndarray:
@@ -154,6 +157,26 @@ def body_points(positions, samples_per_bone: int = 5) -> tuple[np.ndarray, np.nd
     return pts.reshape(*p.shape[:-2], -1, 3), radii
 
 
+def in_walls(xz, walls, scene=None, margin: float = WALL_MARGIN) -> np.ndarray:
+    """bool [B, ...]: world points ``xz [B, ..., 2]`` in the walls, i.e. outside the walkable floor rectangle
+    shrunk by ``margin`` metres. ``walls``: a sequence of ``(floor_min, floor_max)`` pairs ([2] each), one per
+    scene, with ``scene`` [B] choosing one per window (None: ``walls`` holds one rectangle for every window)."""
+    xz = np.asarray(xz, np.float64)
+    rects = np.asarray(walls, np.float64)
+    if rects.ndim != 3 or rects.shape[1:] != (2, 2):
+        raise ValueError(f"walls: expected (floor_min, floor_max) pairs [S, 2, 2], got shape {rects.shape}")
+    if scene is None:
+        if len(rects) != 1:
+            raise ValueError(f"{len(rects)} wall rectangles need `scene` [B] (one index per window)")
+        idx = np.zeros(xz.shape[0], int)
+    else:
+        idx = np.asarray(scene).reshape(-1)
+        if idx.shape[0] != xz.shape[0] or idx.min() < 0 or idx.max() >= len(rects):
+            raise ValueError(f"scene must hold one index in [0, {len(rects)}) per window ({xz.shape[0]})")
+    r = rects[idx].reshape((xz.shape[0],) + (1,) * (xz.ndim - 2) + (2, 2))
+    return np.any((xz < r[..., 0, :] + margin) | (xz > r[..., 1, :] - margin), axis=-1)
+
+
 def penetration(
     positions,
     surface: Surface = None,
@@ -161,11 +184,16 @@ def penetration(
     mask=None,
     samples_per_bone: int = 5,
     max_depth: float | None = None,
+    walls=None,
+    wall_margin: float = WALL_MARGIN,
 ) -> dict[str, float]:
     """Penetration of the body into the scene: ``{"mean_mm", "max_mm"}`` (definitions in the module docstring).
 
     positions [B, T, J, 3] (or [T, J, 3]) world metres; ``max_depth`` (metres) treats deeper points as under an
-    overhang (not penetrating); None keeps the exact 2.5D rule."""
+    overhang (not penetrating); None keeps the exact 2.5D rule. With ``walls`` (see :func:`in_walls`) the points
+    in the walls are reported apart: ``scene_mean_mm`` / ``scene_max_mm`` count only the points over the walkable
+    floor (floor and furniture), ``wall_mean_mm`` / ``wall_max_mm`` only the others, and ``wall_frames`` is the
+    fraction of frames with a point inside a wall; ``mean_mm`` / ``max_mm`` stay the whole body's."""
     pts, radii = body_points(positions, samples_per_bone)  # [..., T, P, 3], [P]
     ground = surface_heights(pts[..., [0, 2]], surface, scene)  # [..., T, P]
     depth = np.maximum(ground - (pts[..., 1] - radii), 0.0)
@@ -175,7 +203,17 @@ def penetration(
     valid = _window_weights(mask, frame.shape) > 0
     if not valid.any():
         raise ValueError("penetration: no valid windows (mask is all False)")
-    return {"mean_mm": 1000.0 * _wmean(frame, mask), "max_mm": 1000.0 * float(frame[valid].max())}
+    out = {"mean_mm": 1000.0 * _wmean(frame, mask), "max_mm": 1000.0 * float(frame[valid].max())}
+    if walls is not None:
+        wall = in_walls(pts[..., [0, 2]], walls, scene, wall_margin)  # [..., T, P]
+        in_scene = np.where(wall, 0.0, depth).max(axis=-1)
+        in_wall = np.where(wall, depth, 0.0).max(axis=-1)
+        out.update({
+            "scene_mean_mm": 1000.0 * _wmean(in_scene, mask), "scene_max_mm": 1000.0 * float(in_scene[valid].max()),
+            "wall_mean_mm": 1000.0 * _wmean(in_wall, mask), "wall_max_mm": 1000.0 * float(in_wall[valid].max()),
+            "wall_frames": _wmean((in_wall > 0).astype(np.float64), mask),
+        })  # fmt: skip
+    return out
 
 
 def codebook_usage(indices, codebook_size: int) -> dict[str, float]:

@@ -19,16 +19,25 @@ each window's start pose; metres, y up) and computes, against the dataset's scen
                           the top-surface height raster of the scene (2 cm cells). A frame counts its deepest
                           point; the mean is over all frames (0 when none penetrates), the max over all frames.
                           Exact for 2.5D geometry; a body part under an overhang (a table top) counts as inside.
+* ``penetration_scene_mean_mm`` / ``_max_mm``  the same over the points above the walkable floor only (floor and
+                          furniture), and ``penetration_wall_mean_mm`` / ``_max_mm`` over the points in the walls
+                          (outside the scene's ``floor_min`` / ``floor_max`` rectangle shrunk by one raster cell,
+                          ``metrics.WALL_MARGIN``); ``wall_frames``: the fraction of frames with a point in a wall.
+                          The walls are 2.5 m columns of the raster, so one window that drifts into a wall would
+                          otherwise set the max to ~2.5 m and dominate the mean.
 * ``codebook_usage`` / ``codebook_perplexity``  fraction of the K codes used on the split, exp(entropy)
 
-Diagnostics that split the position error: ``mpjpe_local_mm`` (joints relative to the pelvis: the pose without
-the root path), ``root_error_mm`` (pelvis position) and ``root_height_error_mm`` (|pelvis y error|: what the
-scene's surface heights determine when sitting or stepping up).
+Diagnostics that split the position error: ``mpjpe_local_mm`` (joints relative to the pelvis, per frame: the
+pose without the root path; the MPJPE of MoMask-style tokenizer evaluations, which subtract the pelvis of each
+frame from both the prediction and the ground truth), ``root_error_mm`` (pelvis position) and
+``root_height_error_mm`` (|pelvis y error| per frame: what the scene's surface heights determine when sitting or
+stepping up).
 
 When the dataset records activity segments per sequence (the synthetic world's ``info.sequences[id].segments``),
-``breakdown`` repeats the main metrics for *interaction* windows (at least ``INTERACTION_MIN_FRAMES`` frames of
-sitting down, seated, standing up or stepping up/down: the body meets a surface other than the floor) and
-*locomotion* windows (the rest), which is where a scene-aware decoder should and should not make a difference.
+``breakdown`` repeats the metrics of ``GROUP_METRICS`` for *interaction* windows (at least
+``INTERACTION_MIN_FRAMES`` frames of sitting down, seated, standing up or stepping up/down: the body meets a
+surface other than the floor) and *locomotion* windows (the rest), which is where a scene-aware decoder should and
+should not make a difference.
 
 The same contact and penetration numbers of the ground truth are reported under ``ground_truth`` (what the
 metric gives for the data itself; the synthetic world's motions are built to touch surfaces within 1 cm).
@@ -114,17 +123,25 @@ def _masked_mean(x: np.ndarray, mask: np.ndarray) -> float:
 
 
 GROUPS = ("interaction", "locomotion")
-GROUP_METRICS = ("mpjpe_mm", "mpjve_mm", "root_height_error_mm", "contact", "penetration_mean_mm")
+GROUP_METRICS = ("mpjpe_mm", "mpjpe_local_mm", "mpjve_mm", "root_height_error_mm", "contact", "penetration_mean_mm",
+                 "penetration_scene_mean_mm", "penetration_wall_mean_mm", "wall_frames")  # fmt: skip
 
 
-def _add_group(acc: dict, pred, gt, surfaces, scene, mask, tol, samples, max_depth) -> None:
+def _add_group(acc: dict, pred, gt, surfaces, walls, scene, mask, tol, samples, max_depth) -> dict:
+    """Adds the batch's means over the windows of ``mask`` to ``acc`` (GROUP_METRICS); returns its maxima."""
     n = int(mask.sum())
     acc["mpjpe_mm"].add(metrics.mpjpe(pred, gt, mask), n)
+    acc["mpjpe_local_mm"].add(metrics.mpjpe(pred - pred[..., :1, :], gt - gt[..., :1, :], mask), n)
     acc["mpjve_mm"].add(metrics.mpjve(pred, gt, mask), n)
     acc["root_height_error_mm"].add(1000.0 * _masked_mean(np.abs(pred[..., 0, 1] - gt[..., 0, 1]), mask), n)
     acc["contact"].add(metrics.foot_contact_score(pred, surfaces, scene, mask, tol=tol), n)
-    pen = metrics.penetration(pred, surfaces, scene, mask, samples_per_bone=samples, max_depth=max_depth)
+    pen = metrics.penetration(pred, surfaces, scene, mask, samples_per_bone=samples, max_depth=max_depth,
+                              walls=walls)  # fmt: skip
     acc["penetration_mean_mm"].add(pen["mean_mm"], n)
+    acc["penetration_scene_mean_mm"].add(pen["scene_mean_mm"], n)
+    acc["penetration_wall_mean_mm"].add(pen["wall_mean_mm"], n)
+    acc["wall_frames"].add(pen["wall_frames"], n)
+    return pen
 
 
 class _Mean:
@@ -179,6 +196,7 @@ def evaluate_tokenizer(
     stage, context = make_stage(config, ds, workdir=workdir, progress=progress)
     scene_cfg = config.get("scene") or {}
     surfaces = scene_rasters(config, ds, workdir=workdir, progress=progress)
+    walls = [(m.floor_min, m.floor_max) for m in (ds.scene_meta(s) for s in ds.scene_ids)]  # surfaces' order
 
     loader = WindowLoader(
         ds, split, bs, length=config.data.window, stride=config.data.stride, shuffle=False, drop_remainder=False,
@@ -209,10 +227,11 @@ def evaluate_tokenizer(
     fn = _eval_fn(stage, None if refiner is None else functools.partial(ref_stage.refine,
                                                                          horizontal_only=horizontal))  # fmt: skip
 
-    names = ("mpjpe_mm", "mpjve_mm", "contact", "contact_label_acc", "penetration_mean_mm", "mpjpe_local_mm",
-             "root_error_mm", "root_height_error_mm", "gt_contact", "gt_penetration_mean_mm")  # fmt: skip
-    means = {k: _Mean() for k in names}
-    pen_max = gt_pen_max = 0.0
+    extra = ("contact_label_acc", "root_error_mm", "gt_contact", "gt_penetration_mean_mm",
+             "gt_penetration_scene_mean_mm")  # fmt: skip
+    means = {k: _Mean() for k in (*GROUP_METRICS, *extra)}
+    pen_max = {"max_mm": 0.0, "scene_max_mm": 0.0, "wall_max_mm": 0.0}
+    gt_pen_max = {"max_mm": 0.0, "scene_max_mm": 0.0}
     interaction = interaction_windows(ds, loader.windows, config.data.window)
     groups = {} if interaction is None else {g: {k: _Mean() for k in GROUP_METRICS} for g in GROUPS}
     codes = []
@@ -221,27 +240,24 @@ def evaluate_tokenizer(
         mask, scene = batch["mask"], batch["scene"]
         n = int(mask.sum())
         pred, gt = out["pred"], out["gt"]
-        means["mpjpe_mm"].add(metrics.mpjpe(pred, gt, mask), n)
-        means["mpjve_mm"].add(metrics.mpjve(pred, gt, mask), n)
-        means["mpjpe_local_mm"].add(metrics.mpjpe(pred - pred[..., :1, :], gt - gt[..., :1, :], mask), n)
+        pen = _add_group(means, pred, gt, surfaces, walls, scene, mask, tol, samples, max_depth)
+        pen_max = {k: max(v, pen[k]) for k, v in pen_max.items()}
         root_err = pred[..., 0, :] - gt[..., 0, :]  # [B, N, 3] metres
         means["root_error_mm"].add(1000.0 * _masked_mean(np.linalg.norm(root_err, axis=-1), mask), n)
-        means["root_height_error_mm"].add(1000.0 * _masked_mean(np.abs(root_err[..., 1]), mask), n)
-        means["contact"].add(metrics.foot_contact_score(pred, surfaces, scene, mask, tol=tol), n)
         means["gt_contact"].add(metrics.foot_contact_score(gt, surfaces, scene, mask, tol=tol), n)
         means["contact_label_acc"].add(metrics.contact_accuracy(out["pred_contact"], out["gt_contact"], mask), n)
-        pen = metrics.penetration(pred, surfaces, scene, mask, samples_per_bone=samples, max_depth=max_depth)
-        gpen = metrics.penetration(gt, surfaces, scene, mask, samples_per_bone=samples, max_depth=max_depth)
-        means["penetration_mean_mm"].add(pen["mean_mm"], n)
+        gpen = metrics.penetration(gt, surfaces, scene, mask, samples_per_bone=samples, max_depth=max_depth,
+                                   walls=walls)  # fmt: skip
         means["gt_penetration_mean_mm"].add(gpen["mean_mm"], n)
-        pen_max, gt_pen_max = max(pen_max, pen["max_mm"]), max(gt_pen_max, gpen["max_mm"])
+        means["gt_penetration_scene_mean_mm"].add(gpen["scene_mean_mm"], n)
+        gt_pen_max = {k: max(v, gpen[k]) for k, v in gt_pen_max.items()}
         codes.append(np.asarray(out["indices"])[mask])
         if groups:
             inter = interaction[batch["window"]]
             for g, sel in zip(GROUPS, (inter, ~inter)):
                 gm = mask & sel
                 if gm.any():
-                    _add_group(groups[g], pred, gt, surfaces, scene, gm, tol, samples, max_depth)
+                    _add_group(groups[g], pred, gt, surfaces, walls, scene, gm, tol, samples, max_depth)
     usage = metrics.codebook_usage(np.concatenate(codes), stage.cfg.codebook_size)
 
     record = {
@@ -262,7 +278,12 @@ def evaluate_tokenizer(
             "contact": means["contact"].value,
             "contact_label_acc": means["contact_label_acc"].value,
             "penetration_mean_mm": means["penetration_mean_mm"].value,
-            "penetration_max_mm": pen_max,
+            "penetration_max_mm": pen_max["max_mm"],
+            "penetration_scene_mean_mm": means["penetration_scene_mean_mm"].value,
+            "penetration_scene_max_mm": pen_max["scene_max_mm"],
+            "penetration_wall_mean_mm": means["penetration_wall_mean_mm"].value,
+            "penetration_wall_max_mm": pen_max["wall_max_mm"],
+            "wall_frames": means["wall_frames"].value,
             "codebook_usage": usage["usage"],
             "codebook_perplexity": usage["perplexity"],
             "mpjpe_local_mm": means["mpjpe_local_mm"].value,
@@ -272,7 +293,9 @@ def evaluate_tokenizer(
         "ground_truth": {
             "contact": means["gt_contact"].value,
             "penetration_mean_mm": means["gt_penetration_mean_mm"].value,
-            "penetration_max_mm": gt_pen_max,
+            "penetration_max_mm": gt_pen_max["max_mm"],
+            "penetration_scene_mean_mm": means["gt_penetration_scene_mean_mm"].value,
+            "penetration_scene_max_mm": gt_pen_max["scene_max_mm"],
         },
         "breakdown": {
             g: {"num_windows": v["mpjpe_mm"].count, **{k: m.value for k, m in v.items()}} for g, v in groups.items()
@@ -281,6 +304,7 @@ def evaluate_tokenizer(
             "contact_tol_m": tol,
             "samples_per_bone": samples,
             "penetration_max_depth_m": max_depth,
+            "wall_margin_m": metrics.WALL_MARGIN,
             "raster_cell_m": float(scene_cfg.get("raster_cell", 0.02)),
             "body_model": "5 spheres per bone on the 21 bones (radii metrics.BONE_RADIUS), 2.5D top-surface rule",
             "codebook_size": stage.cfg.codebook_size,
@@ -303,11 +327,14 @@ def markdown_row(record: dict) -> str:
 
 
 def eval_tokenizer_main(workdir: str | Path, split: str = "test", *, batch_size: int | None = None,
-                        progress: bool = True, refiner: str | Path | None = None,
-                        horizontal: bool = False) -> str:  # fmt: skip
-    """What ``scemos eval tokenizer`` runs: evaluates, writes the JSON, prints and returns the markdown row."""
+                        progress: bool = True, refiner: str | Path | None = None, horizontal: bool = False,
+                        step: int | None = None, out: str | Path | None = None) -> str:  # fmt: skip
+    """What ``scemos eval tokenizer`` runs: evaluates (the checkpoint of ``step``, default the latest), writes the
+    JSON (to ``out``, default :func:`eval_path`), prints and returns the markdown row."""
     record = evaluate_tokenizer(workdir, split, batch_size=batch_size, progress=progress, refiner=refiner,
-                                horizontal=horizontal)  # fmt: skip
+                                horizontal=horizontal, step=step, write=out is None)  # fmt: skip
+    if out is not None:
+        fileio.write_json(out, record)
     row = markdown_row(record)
     gt = record["ground_truth"]
     print(f"{record['name']} on {split} ({record['num_windows']} windows, step {record['step']}):")
@@ -315,6 +342,6 @@ def eval_tokenizer_main(workdir: str | Path, split: str = "test", *, batch_size:
     print(row)
     print(
         f"ground truth: contact {gt['contact']:.3f}, penetration {gt['penetration_mean_mm']:.2f} / "
-        f"{gt['penetration_max_mm']:.1f} mm; wrote {eval_path(workdir, split, refiner is not None, horizontal)}"
+        f"{gt['penetration_max_mm']:.1f} mm; wrote {out or eval_path(workdir, split, refiner is not None, horizontal)}"
     )
     return row
