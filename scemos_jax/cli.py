@@ -213,9 +213,10 @@ def build_parser() -> argparse.ArgumentParser:
     q = data.add_parser("prepare", help="height rasters, BEV view features and text features (cached, resumable)")
     q.add_argument("dir", type=Path)
     q.add_argument("--image-encoder", type=Path, default=None,
-                   help="DINOv2 ONNX file, or dinov2-imgfocus / efficientnet-lite0 (default: built-in stand-in)")
+                   help="ONNX file, or dinov2-imgfocus (default), efficientnet-lite0, builtin-patchstats")  # fmt: skip
     q.add_argument("--text-encoder", type=Path, default=None, help="T5 ONNX file (default: MiniLM-L3, offline)")
-    q.add_argument("--tokenizer", type=Path, default=None, help="tokenizer.json of --text-encoder")
+    q.add_argument("--tokenizer", type=Path, default=None,
+                   help="tokenizer.json (or a BERT-uncased WordPiece vocab.txt) of --text-encoder")  # fmt: skip
     q.add_argument("--view-cell", type=float, default=0.5, help="one BEV view per visited cell of this size (m)")
     q.add_argument("--view", default="corner", choices=("corner", "ego"),
                    help="corner: the paper's room-corner camera; ego: top-down, turned with the body")  # fmt: skip

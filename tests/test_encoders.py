@@ -71,7 +71,7 @@ def test_long_texts_are_truncated_to_the_length():
 
 def test_text_id_names_model_tokenizer_and_length(text_encoder):
     model, tok = default_text_model()
-    assert model.name == "paraphrase-MiniLM-L3-v2.onnx" and tok.name == "tokenizer.json"
+    assert model.name == "paraphrase-MiniLM-L3-v2.onnx" and tok.name == "bert-base-uncased-vocab.txt"
     assert text_encoder.id.startswith("paraphrase-minilm-l3-v2-" + text_encoder.sha256[:12])
     assert text_encoder.id.endswith("-S32-meanpool") and text_encoder.tokenizer_sha256[:8] in text_encoder.id
     assert text_encoder.vocab_size == text_encoder.embedding_rows == 30522
