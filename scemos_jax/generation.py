@@ -231,11 +231,13 @@ class GenerationResult:
     fps: int = motion.FPS
 
     def save(self, out: str | Path, scene: Scene | None = None, gif: bool = True) -> dict[str, str]:
-        """Writes motion.npz, motion.bvh, bev_<s>.png and (with the scene) motion.gif into ``out``."""
+        """Writes motion.npz, motion.bvh, motion.glb (with the scene's mesh when given), bev_<s>.png and (with the
+        scene) motion.gif into ``out``."""
         from PIL import Image
 
         from scemos_jax import bvh, viz
         from scemos_jax.fileio import atomic_path, write_json, write_npz
+        from scemos_jax.gltf import write_glb
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -246,6 +248,10 @@ class GenerationResult:
         files["npz"] = str(out / "motion.npz")
         bvh.write_bvh(out / "motion.bvh", self.rotations, self.positions[:, 0], fps=self.fps)
         files["bvh"] = str(out / "motion.bvh")
+        # glTF 2.0 binary: the animated skeleton (and the room, when known) for Blender and three.js viewers
+        write_glb(out / "motion.glb", self.rotations, self.positions[:, 0], fps=self.fps,
+                  scene_mesh=None if scene is None else scene.mesh)  # fmt: skip
+        files["glb"] = str(out / "motion.glb")
         for s, img in enumerate(self.bev):
             with atomic_path(out / f"bev_{s:02d}.png", ".png") as tmp:
                 Image.fromarray(img).save(tmp, format="PNG")

@@ -62,9 +62,13 @@ def test_generate_in_a_dataset_scene_writes_motion(gen, run, tmp_path):
     files = result.save(tmp_path / "out", sc)
     with np.load(files["npz"]) as z:
         np.testing.assert_array_equal(z["positions"], result.positions)
-    assert set(files) == {"npz", "bvh", "gif"}
+    assert set(files) == {"npz", "bvh", "glb", "gif"}
     pos = bvh_positions(files["bvh"])
     np.testing.assert_allclose(pos[:, 0], result.positions[:, 0], atol=1e-5)  # root channels = the pelvis path
+    # the GLB holds the room (read back by trimesh, not the writer) beside the animated skeleton
+    glb = trimesh.load(files["glb"], process=False)
+    assert set(glb.geometry) == {"scemos_body", "scemos_scene"}
+    np.testing.assert_allclose(glb.geometry["scemos_scene"].bounds, sc.mesh.bounds, atol=1e-5)
     assert json.loads((tmp_path / "out" / "generation.json").read_text())["frames"] == 144
     # reproducible from the seed
     again, _ = gen.generate(scene, "walk to the chair", start=start, segments=2, seed=1)
