@@ -129,8 +129,21 @@ def _resolve(target: str):
 
 
 def cmd_train(args) -> int:
+    from scemos_jax import distributed
+
+    multi = distributed.initialize(args.coordinator, args.num_processes, args.process_id, auto=args.distributed)
     fn = _resolve(TRAIN_STAGES[args.stage])
-    return int(fn(args.config, args.workdir, list(args.overrides), progress=not args.no_progress))
+    mesh = None
+    if args.fsdp > 1:
+        from scemos_jax.training.sharding import make_mesh
+
+        mesh = make_mesh(model=args.fsdp)
+    status = int(fn(args.config, args.workdir, list(args.overrides), progress=not args.no_progress, mesh=mesh))
+    if multi:
+        import jax
+
+        jax.distributed.shutdown()
+    return status
 
 
 def cmd_eval(args) -> int:
@@ -258,6 +271,14 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--config", default=None, help="experiments/<stage>/<name>.py[:arg]")
     q.add_argument("--workdir", type=Path, required=True, help="run folder: config.json, checkpoints/, logs/")
     q.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = q.add_argument_group("several processes (jax.distributed; every process runs the same command)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="process 0's address")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="0 .. N-1")
+    g.add_argument("--distributed", action="store_true",
+                   help="detect the cluster (SLURM, Open MPI, Cloud TPU) instead of the three flags above")  # fmt: skip
+    q.add_argument("--fsdp", type=int, default=1, metavar="M",
+                   help="shard parameters and optimiser state over M devices (a (data, model) mesh; 1: replicate)")  # fmt: skip
     q.set_defaults(func=cmd_train, accepts_overrides=True)
 
     ev = sub.add_parser("eval", help="evaluate a trained stage, or generated motion, on a split").add_subparsers(

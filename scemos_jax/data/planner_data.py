@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from scemos_jax.data.format import DatasetError
-from scemos_jax.data.windows import STRIDE, WINDOW, WindowLoader
+from scemos_jax.data.windows import STRIDE, WINDOW, WindowLoader, pad_rows
 from scemos_jax.rotations import rotate_y
 
 POSE_CHANNELS = 4
@@ -188,11 +188,11 @@ class PlannerLoader(WindowLoader):
         self.goals, self.has_goal = window_goals(ds, self.windows, self.starts, length)
 
     def batch(self, idx: np.ndarray) -> dict[str, np.ndarray]:
-        """The batch of kept windows ``idx`` (indices into ``self.windows``), padded to the batch size."""
+        """The batch of kept windows ``idx`` (indices into ``self.windows``), padded to this process's batch
+        size."""
         idx = np.asarray(idx, np.int64)
         valid = len(idx)
-        pad = self.batch_size - valid
-        idx_full = np.concatenate([idx, np.repeat(idx[:1], pad)]) if pad else idx
+        idx_full = pad_rows(idx, self.local_batch)
         w = self.windows[idx_full]
         tid = w[:, 2]
         vrow = self.view_rows[idx_full]
@@ -211,6 +211,6 @@ class PlannerLoader(WindowLoader):
             goal=self.goals[idx_full],
             goal_mask=self.has_goal[idx_full],
             window=self.rows[idx_full].astype(np.int32),
-            mask=np.arange(self.batch_size) < valid,
+            mask=np.arange(self.local_batch) < valid,
         )
         return out

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from scemos_jax.data.format import Dataset, DatasetError
-from scemos_jax.data.windows import rot6d_table
+from scemos_jax.data.windows import ProcessShard, pad_rows, rot6d_table
 from scemos_jax.motion import encode
 from scemos_jax.rotations import quat_to_rot6d
 
@@ -92,7 +92,7 @@ def segment_features(ds: Dataset, segments: np.ndarray, offsets: np.ndarray | No
     return motion_features(pos, rot, con, valid), valid
 
 
-class SegmentLoader:
+class SegmentLoader(ProcessShard):
     """Fixed-shape batches of a split's annotated segments in a seeded order with a saveable position (the
     contract of :class:`~scemos_jax.data.windows.WindowLoader`: ``state_dict`` / ``load_state_dict``).
 
@@ -130,20 +130,25 @@ class SegmentLoader:
         n = len(self.segments)
         order = np.random.default_rng([self.seed, self.epoch]).permutation(n) if self.shuffle else np.arange(n)
         idx = order[self.step * self.batch_size : (self.step + 1) * self.batch_size]
-        rng = np.random.default_rng([self.seed, self.epoch, self.step, 1]) if self.crop else None
+        # the crop draws of the whole global batch, so that every process's rows get the draws they get in one
+        u = np.random.default_rng([self.seed, self.epoch, self.step, 1]).random(self.batch_size) if self.crop else None
         self.step += 1
-        return self.batch(idx, rng)
+        return self.batch(self._local(idx), None if u is None else self._local(u))
 
-    def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
-        """The batch of segments ``idx`` (rows of ``self.segments``), padded to the batch size; ``rng`` draws the
-        crop offsets of segments longer than ``max_frames`` (None: offset 0)."""
+    def batch(self, idx: np.ndarray, crop: np.random.Generator | np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The batch of segments ``idx`` (rows of ``self.segments``), padded to this process's batch size;
+        ``crop`` (a Generator, or uniform draws in [0, 1) per row) places the crops of segments longer than
+        ``max_frames`` (None: offset 0)."""
         idx = np.asarray(idx, np.int64)
         valid = len(idx)
-        pad = self.batch_size - valid
-        idx_full = np.concatenate([idx, np.repeat(idx[:1], pad)]) if pad else idx
+        idx_full = pad_rows(idx, self.local_batch)
         seg = self.segments[idx_full]
         spare = np.maximum(seg[:, 2] - seg[:, 1] - self.max_frames, 0)
-        offsets = None if rng is None else np.floor(rng.random(len(seg)) * (spare + 1)).astype(np.int64)
+        if isinstance(crop, np.random.Generator):
+            crop = crop.random(len(seg))
+        elif crop is not None:
+            crop = np.concatenate([crop, np.zeros(len(seg) - len(crop))])  # the padding rows (masked)
+        offsets = None if crop is None else np.floor(crop * (spare + 1)).astype(np.int64)
         feats, frames = segment_features(self.ds, seg, offsets, self.max_frames)
         if self.normalizer is not None:
             feats = normalize_masked(self.normalizer, feats, frames)
@@ -152,7 +157,7 @@ class SegmentLoader:
             "frames": frames,
             "text": seg[:, 3].astype(np.int32),
             "segment": idx_full.astype(np.int32),
-            "mask": np.arange(self.batch_size) < valid,
+            "mask": np.arange(self.local_batch) < valid,
         }
 
     def state_dict(self) -> dict:

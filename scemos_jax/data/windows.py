@@ -90,7 +90,40 @@ def compute_normalizer(
     return Normalizer.from_moments(total, total_sq, len(win) * length)
 
 
-class WindowLoader:
+class ProcessShard:
+    """The rows of every batch one process of a multi-process run loads (``jax.distributed``; the contract the
+    training loop calls): ``set_process_shard(i, n)`` keeps rows ``[i * B/n, (i + 1) * B/n)`` of each global
+    batch of B rows. The batch order, the random draws and ``state_dict()`` stay those of the global batch, so
+    n processes together see exactly what one process sees."""
+
+    process_index, process_count = 0, 1
+
+    def set_process_shard(self, index: int, count: int) -> None:
+        index, count = int(index), int(count)
+        if count < 1 or not 0 <= index < count:
+            raise ValueError(f"set_process_shard: process {index} of {count} is not a valid shard")
+        if self.batch_size % count:
+            raise ValueError(f"the batch size {self.batch_size} is not divisible by the {count} processes")
+        self.process_index, self.process_count = index, count
+
+    @property
+    def local_batch(self) -> int:
+        """Rows per batch of this process."""
+        return self.batch_size // self.process_count
+
+    def _local(self, x: np.ndarray) -> np.ndarray:
+        """This process's rows of per-row values ``x`` of a global batch."""
+        a = self.process_index * self.local_batch
+        return x[a : a + self.local_batch]
+
+
+def pad_rows(idx: np.ndarray, rows: int) -> np.ndarray:
+    """``idx`` padded to ``rows`` entries by repeating its first (index 0 when empty; masked out anyway)."""
+    pad = rows - len(idx)
+    return np.concatenate([idx, np.repeat(idx[:1] if len(idx) else np.zeros(1, idx.dtype), pad)]) if pad else idx
+
+
+class WindowLoader(ProcessShard):
     """Iterator of fixed-shape batches over a split's windows, in a seeded order, with saveable position.
 
     ``repeat=True`` (training) runs over epochs forever, reshuffling each epoch from ``(seed, epoch)``;
@@ -151,13 +184,12 @@ class WindowLoader:
         order = self._epoch_order()
         idx = order[self.step * self.batch_size : (self.step + 1) * self.batch_size]
         self.step += 1
-        return self.batch(idx)
+        return self.batch(self._local(idx))
 
     def batch(self, idx: np.ndarray) -> dict[str, np.ndarray]:
-        """The batch of windows ``idx`` (indices into ``self.windows``), padded to the batch size."""
+        """The batch of windows ``idx`` (indices into ``self.windows``), padded to this process's batch size."""
         valid = len(idx)
-        pad = self.batch_size - valid
-        idx_full = np.concatenate([idx, np.repeat(idx[:1], pad)]) if pad else idx
+        idx_full = pad_rows(np.asarray(idx, np.int64), self.local_batch)
         w = self.windows[idx_full]
         feats, start = window_features(self.ds, w, self.length)
         if self.normalizer is not None:  # in place: the batch array is ours
@@ -169,7 +201,7 @@ class WindowLoader:
             "scene": self._scene_of_seq[w[:, 0]],
             "text": w[:, 2].astype(np.int32),
             "window": idx_full.astype(np.int32),
-            "mask": np.arange(self.batch_size) < valid,
+            "mask": np.arange(self.local_batch) < valid,
         }
 
     def state_dict(self) -> dict:

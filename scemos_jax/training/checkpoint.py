@@ -26,17 +26,20 @@ class CheckpointError(ValueError):
     """A checkpoint folder that cannot be restored into the requested state; names the folder and step."""
 
 
-def abstract_like(tree: Any, sharding: jax.sharding.Sharding | None = None) -> Any:
-    """``jax.ShapeDtypeStruct`` leaves with the shapes/dtypes of ``tree`` and ``sharding`` (or their own).
+def abstract_like(tree: Any, sharding: Any = None) -> Any:
+    """``jax.ShapeDtypeStruct`` leaves with the shapes/dtypes of ``tree`` and ``sharding`` (or their own):
+    one sharding for every leaf, or a pytree of shardings matching ``tree``.
 
     ``tree`` may hold arrays or ShapeDtypeStructs (e.g. from ``jax.eval_shape`` of a stage's ``init_state``).
     """
 
-    def leaf(x):
-        s = sharding if sharding is not None else getattr(x, "sharding", None)
+    def leaf(x, s=None):
+        s = s if s is not None else getattr(x, "sharding", None)
         return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s)
 
-    return jax.tree.map(leaf, tree)
+    if sharding is None or isinstance(sharding, jax.sharding.Sharding):
+        return jax.tree.map(lambda x: leaf(x, sharding), tree)
+    return jax.tree.map(leaf, tree, sharding)
 
 
 def _path_name(path) -> str:

@@ -51,7 +51,14 @@ from scemos_jax.config import (
 )
 from scemos_jax.training.checkpoint import Checkpointer, abstract_like
 from scemos_jax.training.metrics_log import MetricWriter
-from scemos_jax.training.sharding import batch_sharding, make_mesh, replicate, replicated_sharding, shard_batch
+from scemos_jax.training.sharding import (
+    batch_sharding,
+    make_mesh,
+    replicate,
+    replicated_sharding,
+    shard_batch,
+    state_shardings,
+)
 from scemos_jax.training.state import Stage, TrainState
 
 CONFIG_FILE = "config.json"
@@ -216,7 +223,11 @@ class Trainer:
         step donates its buffers.
       best_metric, best_mode: a logged name (e.g. ``"eval/loss"``) whose best value ("min"/"max") and step are
         kept in the checkpoint meta.
-      mesh: device mesh (default: all local devices, :func:`~scemos_jax.training.sharding.make_mesh`).
+      mesh: device mesh (default: every device of every process, :func:`~scemos_jax.training.sharding.make_mesh`);
+        a ``("data", "model")`` mesh shards the state FSDP-style (:func:`~scemos_jax.training.sharding.state_shardings`).
+        With several processes (``jax.distributed``) every process runs the same Trainer; each loads only its
+        rows of every batch (the loader's ``set_process_shard``), checkpoints are written collectively, and
+        config.json, logs, the progress bar and messages come from process 0 only.
       extra_meta: JSON-able dict saved in every checkpoint meta; its ``"encoders"`` entry (ids of the frozen
         encoders the stage reads features of) must match on resume.
       callbacks: ``cb(step, state)`` after each step (``state`` is donated by the next step: do not keep it).
@@ -260,6 +271,11 @@ class Trainer:
         self.eval_fn, self.eval_every = eval_fn, (int(eval_every) if eval_every else None)
         self.best_metric, self.best_mode = best_metric, best_mode
         self.mesh = make_mesh() if mesh is None else mesh
+        self.main_process = jax.process_index() == 0
+        if jax.process_count() > 1:
+            if not hasattr(loader, "set_process_shard"):
+                raise TypeError("with several processes the loader needs set_process_shard(index, count)")
+            loader.set_process_shard(jax.process_index(), jax.process_count())
         self.progress, self.extra_meta = progress, dict(extra_meta or {})
         self.callbacks, self.handle_signals = tuple(callbacks), handle_signals
         self._traces = [0]
@@ -317,7 +333,7 @@ class Trainer:
                         f"{', '.join(diff)}:\n{lines}\nUse a new workdir, or resume with the saved config "
                         f"(only {', '.join(RESUMABLE_KEYS)} may change)"
                     )
-        if self.config is not None:
+        if self.config is not None and self.main_process:
             fileio.write_bytes(cfg_path, config_to_json(self.config).encode())
             write_paths(self.workdir, self.config)
         return meta
@@ -348,6 +364,7 @@ class Trainer:
         self._signal = None
         mesh = self.mesh
         rep, data = replicated_sharding(mesh), batch_sharding(mesh)
+        multi = jax.process_count() > 1
         previous_handlers = self._install_signals()
         ckpt = Checkpointer(self.workdir / CHECKPOINT_DIR, max_to_keep=self.keep)
         writer = None
@@ -366,13 +383,16 @@ class Trainer:
             # The first batch serves both to build the state and as the first training batch, so the data
             # position is the same whether the state comes from init or from a checkpoint.
             batch = shard_batch(array_fields(next(self.loader)), mesh)
+            def init_fn(k, b, c):
+                return _strong(self.stage.init_state(k, b, c))
+
+            abstract = jax.eval_shape(init_fn, init_key, batch, context)
+            state_sh = state_shardings(abstract, mesh)  # replicated, or FSDP-split on a ("data", "model") mesh
             if latest is None:
                 # jitted: op-by-op flax init compiles every primitive separately (seconds on CPU)
-                init = jax.jit(lambda k, b, c: _strong(self.stage.init_state(k, b, c)), out_shardings=rep)
-                state = init(init_key, batch, context)
+                state = jax.jit(init_fn, out_shardings=state_sh)(init_key, batch, context)
             else:
-                abstract = jax.eval_shape(self.stage.init_state, init_key, batch, context)
-                state, _ = ckpt.restore(abstract_like(abstract, rep), latest)
+                state, _ = ckpt.restore(abstract_like(abstract, state_sh), latest)
                 if int(state.step) != latest:
                     raise ResumeError(f"{ckpt.directory}: step {latest} holds state.step = {int(state.step)}")
             step = int(state.step)
@@ -383,18 +403,19 @@ class Trainer:
             self._jitted = jax.jit(
                 _make_step(self.stage, names, self._traces),
                 donate_argnums=0,
-                in_shardings=(rep, rep, data, rep, rep),
-                out_shardings=(rep, rep),
+                in_shardings=(state_sh, rep, data, rep, rep),
+                out_shardings=(state_sh, rep),
             )
 
             if step >= self.total_steps:
-                print(f"{self.stage.name}: {self.workdir} is already at step {step} (total {self.total_steps})")
+                if self.main_process:
+                    print(f"{self.stage.name}: {self.workdir} is already at step {step} (total {self.total_steps})")
                 return TrainResult(state, step, "already_done", None, self.last_metrics, self.best, self.num_traces)
 
-            writer = MetricWriter(self.workdir / LOG_DIR, resume_step=step)
+            writer = MetricWriter(self.workdir / LOG_DIR, resume_step=step) if self.main_process else None
             bar = tqdm(
                 total=self.total_steps, initial=step, unit="step", desc=self.stage.name,
-                disable=not self.progress, dynamic_ncols=True, mininterval=1.0,
+                disable=not (self.progress and self.main_process), dynamic_ncols=True, mininterval=1.0,
             )  # fmt: skip
             acc = zero_acc
             last_saved = latest
@@ -415,8 +436,11 @@ class Trainer:
                 bar.update(1)
                 for cb in self.callbacks:
                     cb(step, state)
-                stop = self._signal is not None
                 last = step == self.total_steps
+                boundary = step % self.log_every == 0 or step % self.ckpt_every == 0 or last
+                # Several processes stop together: a signal is acted on at the next log/checkpoint boundary, where
+                # the processes agree on it (one allgather), so that none waits in a collective the others left.
+                stop = self._signal is not None if not multi else boundary and _any_process(self._signal is not None)
                 do_log = step % self.log_every == 0 or last or stop
                 do_ckpt = step % self.ckpt_every == 0 or last or stop
                 do_eval = (
@@ -453,7 +477,8 @@ class Trainer:
                 if do_eval:
                     logged.update({k if "/" in k else f"eval/{k}": float(v) for k, v in self.eval_fn(state).items()})
                 if logged:
-                    writer.write(step, logged)
+                    if writer is not None:
+                        writer.write(step, logged)
                     self.last_metrics.update(logged)
                     self._update_best(step, logged)
                 if do_ckpt and step != last_saved:
@@ -473,6 +498,13 @@ class Trainer:
             ckpt.close()
             for s, h in previous_handlers.items():
                 signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
+def _any_process(flag: bool) -> bool:
+    """True when ``flag`` is true on any process (a collective: every process must call it)."""
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.asarray([flag], np.int32))))
 
 
 def train(stage: Stage, **kwargs) -> TrainResult:
@@ -558,11 +590,12 @@ def train_main(
     except NonFiniteError as e:
         print(f"scemos train: {e}", file=sys.stderr)
         return 3
-    if result.status == "interrupted":
+    if result.status == "interrupted" and jax.process_index() == 0:
         print(
             f"{stage.name}: interrupted by {result.signal} at step {result.step}; checkpoint saved in "
             f"{workdir / CHECKPOINT_DIR}. Run the same command to continue.",
             file=sys.stderr,
         )
-        return 128 + int(signal.Signals[result.signal])
+    if result.status == "interrupted":  # another process's signal stops this one too: report it as SIGTERM
+        return 128 + int(signal.Signals[result.signal or "SIGTERM"])
     return 0
