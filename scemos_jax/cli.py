@@ -278,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--distributed", action="store_true",
                    help="detect the cluster (SLURM, Open MPI, Cloud TPU) instead of the three flags above")  # fmt: skip
     q.add_argument("--fsdp", type=int, default=1, metavar="M",
-                   help="shard parameters and optimiser state over M devices (a (data, model) mesh; 1: replicate)")  # fmt: skip
+                   help="shard parameters and optimiser state over M devices (a (data, model) mesh; 1: "
+                   "replicate them)")  # fmt: skip
     q.set_defaults(func=cmd_train, accepts_overrides=True)
 
     ev = sub.add_parser("eval", help="evaluate a trained stage, or generated motion, on a split").add_subparsers(

@@ -49,10 +49,10 @@ def _start_pair(world: Path, workdir: Path, logs: Path) -> list[subprocess.Popen
     port = _free_port()
     procs = []
     for i in range(2):
-        log = open(logs / f"{workdir.name}-p{i}-{time.monotonic_ns()}.log", "w")  # noqa: SIM115 -- the child's
         cmd = [*_train_cmd(world, workdir), "--coordinator", f"localhost:{port}", "--num-processes", "2",
                "--process-id", str(i)]  # fmt: skip
-        procs.append(subprocess.Popen(cmd, env=_env(), stdout=log, stderr=subprocess.STDOUT, cwd=logs))
+        with open(logs / f"{workdir.name}-p{i}-{time.monotonic_ns()}.log", "w") as log:  # the child keeps its copy
+            procs.append(subprocess.Popen(cmd, env=_env(), stdout=log, stderr=subprocess.STDOUT, cwd=logs))
     return procs
 
 

@@ -224,7 +224,8 @@ class Trainer:
       best_metric, best_mode: a logged name (e.g. ``"eval/loss"``) whose best value ("min"/"max") and step are
         kept in the checkpoint meta.
       mesh: device mesh (default: every device of every process, :func:`~scemos_jax.training.sharding.make_mesh`);
-        a ``("data", "model")`` mesh shards the state FSDP-style (:func:`~scemos_jax.training.sharding.state_shardings`).
+        a ``("data", "model")`` mesh shards the state FSDP-style
+        (:func:`~scemos_jax.training.sharding.state_shardings`).
         With several processes (``jax.distributed``) every process runs the same Trainer; each loads only its
         rows of every batch (the loader's ``set_process_shard``), checkpoints are written collectively, and
         config.json, logs, the progress bar and messages come from process 0 only.
