@@ -45,8 +45,3 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     else:
         jax.distributed.initialize(coordinator, int(num_processes), int(process_id))
     return True
-
-
-def is_main() -> bool:
-    """True in process 0 (the one that writes logs and messages), and in a single-process run."""
-    return jax.process_index() == 0

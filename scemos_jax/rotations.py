@@ -130,11 +130,6 @@ def axis_angle_to_matrix(aa):
     return quat_to_matrix(axis_angle_to_quat(aa))
 
 
-def matrix_to_axis_angle(m):
-    """Rotation matrices [..., 3, 3] -> rotation vectors [..., 3]."""
-    return quat_to_axis_angle(matrix_to_quat(m))
-
-
 def matrix_to_rot6d(m):
     """Rotation matrices [..., 3, 3] -> 6D [..., 6] = (first column, second column)."""
     xp = xp_of(m)

@@ -39,7 +39,7 @@ FILES = {
 
 
 def test_one_config_per_table_row():
-    present = {p.stem for p in EXP.glob("*.py")} - {"common", "stem_compare"}  # the builder and a script
+    present = {p.stem for p in EXP.glob("*.py")} - {"common", "stem_compare", "table2"}  # the builder and scripts
     assert present == set(FILES)
     assert set(FILES.values()) == set(ABLATIONS)
 

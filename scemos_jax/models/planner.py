@@ -122,13 +122,6 @@ class PlannerConfig:
         """Input positions: the start token and up to ``max_tokens`` codes (the last predicts END)."""
         return self.max_tokens + 1
 
-    def prefix_length(self, text_len: int | None = None) -> int:
-        """Prefix slots for a text of ``text_len`` tokens (0 in "concat" mode)."""
-        if self.conditioning == "concat":
-            return 0
-        n_text = 1 if self.text_input == "pooled" else (self.max_text_tokens if text_len is None else text_len)
-        return n_text + self.image_patches
-
 
 # ----------------------------------------------------------------------------------------------------- inputs
 

@@ -78,12 +78,6 @@ class SceneMeta:
                 return o
         raise KeyError(f"scene {self.id}: no object named {name!r}")
 
-    def contains_xz(self, x: float, z: float, margin: float = 0.0) -> bool:
-        return (
-            self.floor_min[0] + margin <= x <= self.floor_max[0] - margin
-            and self.floor_min[1] + margin <= z <= self.floor_max[1] - margin
-        )
-
 
 def _get(d: dict, key: str, kind, where: str, src: str):
     if not isinstance(d, dict) or key not in d:

@@ -333,11 +333,6 @@ class OccupancyStack:
         )
 
 
-def build_occupancy_stack(ds, cell: float = DEFAULT_CELL, *, cache_dir=None, progress: bool = False):
-    """The :class:`OccupancyStack` of a dataset; scene index s is ``ds.scene_index[scene id]``."""
-    return OccupancyStack.from_grids(dataset_occupancy(ds, cell, cache_dir=cache_dir, progress=progress), ds.scene_ids)
-
-
 def layer_heights(layers: int = LAYERS, height: float = HEIGHT) -> np.ndarray:
     """World heights [L] (metres) of the local grid's layer centres: ``(l + 0.5) * height / L``."""
     if layers < 1 or not height > 0:
