@@ -28,7 +28,7 @@ def build(tmp: Path, scene_stem: str = "patch"):
     from scemos_jax.models.refiner import RefinerConfig
     from scemos_jax.models.tokenizer import TokenizerConfig
     from scemos_jax.scene.raster import RasterStack, compute_height_raster
-    from scemos_jax.scene.rooms import generate_room
+    from scemos_jax.synth.rooms import generate_room
     from scemos_jax.training.planner_stage import PlannerStage, random_planner_batch
     from scemos_jax.training.refiner_stage import RefinerStage, refiner_context
     from scemos_jax.training.tokenizer_stage import TokenizerStage

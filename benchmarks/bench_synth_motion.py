@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from scemos_jax.data import synth_motion as S
 from scemos_jax.motion import FPS
+from scemos_jax.synth import motion as S
 
 
 def surface_fn(platform_height: float, seat_height: float):

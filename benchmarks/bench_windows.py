@@ -27,7 +27,7 @@ def main() -> None:
     from scemos_jax.data.windows import WindowLoader
 
     if args.data is None:
-        from scemos_jax.data.world import WorldConfig, build_world
+        from scemos_jax.synth.world import WorldConfig, build_world
 
         tmp = tempfile.mkdtemp(prefix="bench_windows_")
         t = time.perf_counter()

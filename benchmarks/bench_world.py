@@ -17,7 +17,7 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=10)
     ap.add_argument("--sequences", type=int, default=4)
     args = ap.parse_args()
-    from scemos_jax.data.world import WorldConfig, build_world
+    from scemos_jax.synth.world import WorldConfig, build_world
 
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()

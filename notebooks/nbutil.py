@@ -51,7 +51,7 @@ def show(img, path: Path) -> Path:
 def tiny_world(out: Path):
     """The notebooks' world (3 rooms x 1 sequence of 8-10 s) in ``out/world``: loaded when it is there."""
     from scemos_jax.data.format import DatasetError, load_dataset
-    from scemos_jax.data.world import WorldConfig, build_world
+    from scemos_jax.synth.world import WorldConfig, build_world
 
     try:
         return load_dataset(out / "world")

@@ -37,7 +37,7 @@ def cmd_import_trumans(args) -> int:
 
 
 def cmd_data_synth(args) -> int:
-    from scemos_jax.data.world import WorldConfig, build_world
+    from scemos_jax.synth.world import WorldConfig, build_world
 
     cfg = WorldConfig(num_scenes=args.scenes, sequences_per_scene=args.sequences_per_scene, seconds=tuple(args.seconds))
     ds = build_world(args.out, cfg, seed=args.seed, overwrite=args.overwrite, progress=True)

@@ -70,7 +70,7 @@ def _last_metrics(workdir: Path) -> dict:
 
 def _prompts(ds, scene: str, rng: np.random.Generator, n: int) -> list[tuple[str, str]]:
     """(prompt, object name) pairs naming furniture of ``scene``, from the world's own templates."""
-    from scemos_jax.data.texts import describe
+    from scemos_jax.synth.texts import describe
 
     meta = ds.scene_meta(scene)
     furniture = [o for o in meta.objects if o.label not in ("floor", "wall")]
@@ -96,11 +96,11 @@ def _distance_to_object(meta, name: str, xz) -> float:
 def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     from scemos_jax import viz
     from scemos_jax.data.format import DatasetError, load_dataset, summary_text
-    from scemos_jax.data.world import WorldConfig, build_world
     from scemos_jax.evaluation.tokenizer_eval import eval_path, eval_tokenizer_main
     from scemos_jax.features.cache import prepare
     from scemos_jax.generation import Generator
     from scemos_jax.scene.mesh import load_scene_mesh
+    from scemos_jax.synth.world import WorldConfig, build_world
     from scemos_jax.training.planner_run import train_planner_main
     from scemos_jax.training.refiner_run import train_refiner_main
     from scemos_jax.training.tokenizer_run import train_tokenizer_main

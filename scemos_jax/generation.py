@@ -455,7 +455,7 @@ class Generator:
     def _default_start(self, sc: Scene, seed: int) -> tuple[float, float, float]:
         """A free floor spot: from the navigation grid when the scene has metadata, else the floor centre."""
         if sc.meta is not None:
-            from scemos_jax.scene.navigation import FreeSpace, random_free_point
+            from scemos_jax.synth.navigation import FreeSpace, random_free_point
 
             p = random_free_point(FreeSpace.from_meta(sc.meta, body_radius=0.33), np.random.default_rng(seed))
             return float(p[0]), float(p[1]), 0.0

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from scemos_jax.data.windows import window_index
-from scemos_jax.data.world import WorldConfig, build_world
 from scemos_jax.features import cache as C
 from scemos_jax.features.encoders import builtin_image_encoder, make_text_encoder
 from scemos_jax.scene import bev
+from scemos_jax.synth.world import WorldConfig, build_world
 
 RENDER = {"resolution": 48, "spp": 2}
 pytestmark = pytest.mark.render

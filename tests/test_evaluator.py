@@ -10,10 +10,10 @@ import pytest
 
 from scemos_jax.config import ConfigError
 from scemos_jax.data.segments import SegmentLoader, segment_features, segment_index
-from scemos_jax.data.world import WorldConfig, build_world
 from scemos_jax.features.cache import prepare_text
 from scemos_jax.features.encoders import make_text_encoder
 from scemos_jax.models.evaluator import EvaluatorConfig, MotionEncoder, contrastive_loss
+from scemos_jax.synth.world import WorldConfig, build_world
 from scemos_jax.training.evaluator_run import (
     dataset_id,
     eval_evaluator_main,

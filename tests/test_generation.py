@@ -7,11 +7,11 @@ import pytest
 import trimesh
 
 from scemos_jax.bvh import bvh_positions
-from scemos_jax.data.world import WorldConfig, build_world
 from scemos_jax.features.cache import prepare
 from scemos_jax.features.encoders import make_image_encoder
 from scemos_jax.generation import GenerationError, Generator
 from scemos_jax.scene.mesh import SceneMeshError
+from scemos_jax.synth.world import WorldConfig, build_world
 from scemos_jax.training.planner_run import train_planner_main
 from scemos_jax.training.refiner_run import train_refiner_main
 from scemos_jax.training.tokenizer_run import train_tokenizer_main

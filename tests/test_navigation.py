@@ -6,9 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from scemos_jax.scene import navigation as nav
 from scemos_jax.scene.meta import SceneMeta, SceneObject
-from scemos_jax.scene.rooms import build_mesh, generate_room, scene_boxes
+from scemos_jax.synth import navigation as nav
+from scemos_jax.synth.furniture import scene_boxes
+from scemos_jax.synth.rooms import build_mesh, generate_room
 
 R = 0.25
 

@@ -18,9 +18,9 @@ from scemos_jax.config import ConfigError, load_config
 from scemos_jax.data.format import TextSpan, load_dataset
 from scemos_jax.data.planner_data import POSE_CHANNELS, PlannerLoader, pose_channels, window_starts
 from scemos_jax.data.windows import WindowLoader, window_index
-from scemos_jax.data.world import WorldConfig, build_world
 from scemos_jax.features.cache import find_text_cache, find_view_cache, prepare
 from scemos_jax.features.encoders import make_image_encoder
+from scemos_jax.synth.world import WorldConfig, build_world
 from scemos_jax.training.loop import LOG_DIR
 from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.planner_run import (

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from scemos_jax.scene import navigation as nav
 from scemos_jax.scene.meta import load_scene_meta, parse_scene_meta
-from scemos_jax.scene.rooms import (
+from scemos_jax.synth import navigation as nav
+from scemos_jax.synth.rooms import (
     CLIMB_LABELS,
     PALETTE,
     SEAT_LABELS,

@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from scemos_jax import rotations as R
-from scemos_jax.data import synth_motion as S
 from scemos_jax.motion import FPS
 from scemos_jax.skeleton import ANKLE_HEIGHT, FOOT_JOINTS, JOINT, bone_lengths, forward_kinematics
+from scemos_jax.synth import motion as S
+from scemos_jax.synth.motion.builder import _wrap
 
 PLATFORM = (1.8, 3.0, -1.0, 1.0)  # x0, x1, z0, z1
 SEAT = (-2.25, -1.75, 0.25, 0.75)  # a 0.5 m seat box centred on (-2, 0.5), front edge at x = -1.75
@@ -195,7 +196,7 @@ def test_walk_follows_the_path(runs):
         moving = speed > 0.6 * body.walk_speed
         assert moving.mean() > 0.3
         v_dir = np.arctan2(v[:, 0], v[:, 1])
-        assert np.abs(S._wrap(heading - v_dir))[moving].max() < 0.35
+        assert np.abs(_wrap(heading - v_dir))[moving].max() < 0.35
         assert 0.75 * body.walk_speed < np.percentile(speed, 90) < 1.3 * body.walk_speed
         # alternating footfalls: left and right ankles take turns to leave the ground
         off = m.contacts[g.start : g.stop, :2] < 0.5
@@ -231,7 +232,7 @@ def test_idle_and_turn_keep_feet_planted(runs):
         assert 1e-4 < np.ptp(breath, axis=0).max() < 0.1
         t = seg(m, "turn")
         end = R.heading_of(R.quat_to_matrix(m.rotations[t.stop - 1, 0]))
-        assert abs(S._wrap(end + np.pi / 2)) < 0.05
+        assert abs(_wrap(end + np.pi / 2)) < 0.05
         c = m.contacts[t.start : t.stop, :2]
         assert (np.diff(c, axis=0) != 0).sum() >= 4  # re-planting steps
         pel = m.positions[t.start : t.stop, 0, [0, 2]]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from scemos_jax.data.texts import KINDS, OBJECT_NAMES, describe
+from scemos_jax.synth.texts import KINDS, OBJECT_NAMES, describe
 
 
 def test_templates_name_objects_and_colours():

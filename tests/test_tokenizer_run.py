@@ -12,12 +12,12 @@ from ml_collections import ConfigDict
 from scemos_jax.cli import main
 from scemos_jax.config import ConfigError, load_config
 from scemos_jax.data.windows import window_index
-from scemos_jax.data.world import WorldConfig, build_world
 from scemos_jax.evaluation import metrics
 from scemos_jax.evaluation.tokenizer_eval import evaluate_tokenizer
 from scemos_jax.models.tokenizer import ABLATIONS
 from scemos_jax.scene.occupancy import OccupancyGrid, OccupancyStack
 from scemos_jax.scene.raster import HeightRaster, RasterStack, dataset_rasters
+from scemos_jax.synth.world import WorldConfig, build_world
 from scemos_jax.training.checkpoint import Checkpointer
 from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.tokenizer_run import (

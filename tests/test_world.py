@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from scemos_jax.data.format import load_dataset
-from scemos_jax.data.world import WorldConfig, build_world
-from scemos_jax.scene.navigation import surface_height
-from scemos_jax.scene.rooms import scene_boxes
 from scemos_jax.skeleton import ANKLE_HEIGHT, FOOT_JOINTS, JOINT
+from scemos_jax.synth.furniture import scene_boxes
+from scemos_jax.synth.navigation import surface_height
+from scemos_jax.synth.world import WorldConfig, build_world
 
 CFG = WorldConfig(num_scenes=5, sequences_per_scene=2, seconds=(12.0, 25.0))
 
@@ -38,8 +38,8 @@ def test_structure_and_texts(world):
     assert any(w in texts for w in ("sit", "seat")) and any(w in texts for w in ("step", "climb", "go up"))
     # the texts of segments that act on an object name it (by one of its label's words; "stand up" may not),
     # and the only colour a text names is its object's own
-    from scemos_jax.data.texts import OBJECT_NAMES
-    from scemos_jax.scene.rooms import PALETTE
+    from scemos_jax.synth.rooms import PALETTE
+    from scemos_jax.synth.texts import OBJECT_NAMES
 
     by_label = by_colour = 0
     for seq in world.sequences:

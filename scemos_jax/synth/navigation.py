@@ -31,8 +31,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from scemos_jax.scene.furniture import scene_boxes
 from scemos_jax.scene.meta import SceneMeta
+from scemos_jax.synth.furniture import scene_boxes
 
 _SQRT2 = math.sqrt(2.0)
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
@@ -459,7 +459,7 @@ def random_free_point(free: FreeSpace, rng: np.random.Generator, n: int | None =
 def surface_height(meta: SceneMeta, x, z, *, boxes: np.ndarray | None = None) -> np.ndarray:
     """Top-surface height (world y, m) of the scene at world points (x, z) (broadcast; any shape): the highest
     box top above each point, as a ray cast straight down onto the mesh sees it (walls count, at their
-    height); 0 (the ground plane) where no box is. ``boxes``: :func:`scemos_jax.scene.furniture.scene_boxes`
+    height); 0 (the ground plane) where no box is. ``boxes``: :func:`scemos_jax.synth.furniture.scene_boxes`
     of ``meta``, to reuse across calls."""
     if boxes is None:
         boxes = scene_boxes(meta)

@@ -208,7 +208,7 @@ class Segment:
     idle / sit_idle       seconds (sit_idle: an Idle while seated)
     ====================  ======================================================================================
 
-    Kinds are the text kinds of :mod:`scemos_jax.data.texts`.
+    Kinds are the text kinds of :mod:`scemos_jax.synth.texts`.
     """
 
     kind: str

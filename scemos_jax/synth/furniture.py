@@ -2,9 +2,9 @@
 centred on the origin) and its interaction targets, placed in the world from the object's metadata alone (label,
 bounds, yaw in multiples of 90 degrees, top height).
 
-Used by the procedural rooms (scemos_jax/scene/rooms.py: their meshes are built from these parts) and by the
-navigation's surface heights (scemos_jax/scene/navigation.py), so a scene read back from its JSON has exactly
-the surface its mesh has. The catalogue itself is described in scemos_jax/scene/rooms.py.
+Used by the procedural rooms (scemos_jax/synth/rooms.py: their meshes are built from these parts) and by the
+navigation's surface heights (scemos_jax/synth/navigation.py), so a scene read back from its JSON has exactly
+the surface its mesh has. The catalogue itself is described in scemos_jax/synth/rooms.py.
 """
 
 from __future__ import annotations

@@ -5,10 +5,10 @@ and its :class:`~scemos_jax.scene.meta.SceneMeta` (objects with labels, named co
 ranges, top heights and interaction targets). Everything is drawn from ``numpy.random.default_rng(seed)``, so a
 seed always gives the same room, byte for byte.
 
-Geometry is a pure function of the metadata: :func:`~scemos_jax.scene.furniture.object_parts` (the catalogue's
-geometry has its own module, scemos_jax/scene/furniture.py) rebuilds each object's boxes from its label,
+Geometry is a pure function of the metadata: :func:`~scemos_jax.synth.furniture.object_parts` (the catalogue's
+geometry has its own module, scemos_jax/synth/furniture.py) rebuilds each object's boxes from its label,
 bounds, yaw and top height, and the room mesh is built from those parts (:func:`build_mesh`). A scene read back
-from its JSON therefore has the exact surface the mesh has (:func:`scemos_jax.scene.navigation.surface_height`
+from its JSON therefore has the exact surface the mesh has (:func:`scemos_jax.synth.navigation.surface_height`
 uses the same parts). The catalogue (local frame: front faces local +Z, footprint centred on the origin; yaws
 are multiples of 90 degrees so every part stays axis-aligned in the world):
 
@@ -45,16 +45,15 @@ import numpy as np
 import trimesh
 
 from scemos_jax.fileio import write_bytes, write_json
-from scemos_jax.scene import navigation
-from scemos_jax.scene.furniture import (  # noqa: F401  (scene_boxes: importable from here as before)
+from scemos_jax.scene.meta import SceneMeta, SceneObject
+from scemos_jax.synth import navigation
+from scemos_jax.synth.furniture import (
     FURNITURE_LABELS,
     catalogue_targets,
     local_targets,
     object_parts,
     rect_to_world,
-    scene_boxes,
 )
-from scemos_jax.scene.meta import SceneMeta, SceneObject
 
 PALETTE: dict[str, tuple[float, float, float]] = {
     "red": (0.80, 0.12, 0.12),

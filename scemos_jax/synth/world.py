@@ -2,14 +2,14 @@
 
 ``build_world(out, WorldConfig(...), seed)`` writes a dataset in the one format (scemos_jax/data/format.py):
 
-- scenes: ``generate_room`` rooms (scemos_jax/scene/rooms.py), split by scene: the first ``n_train`` scenes
+- scenes: ``generate_room`` rooms (scemos_jax/synth/rooms.py), split by scene: the first ``n_train`` scenes
   train, then val, then test (fractions 0.7 / 0.1 / 0.2, at least one scene each);
 - per scene ``sequences_per_scene`` sequences of 10-60 s (configurable): a random body (proportions, speed,
   stride) starts on free floor and performs *activities* until the sequence is long enough — walk to a seat and
   sit down (stay seated a while, stand up), walk to a platform or stairs and step up onto it (then down), walk
   to an object, walk to a free spot, turn around, stand still. Paths come from the free-space planner, motions
-  from the kinematic synthesiser (scemos_jax/data/synth_motion.py), heights from the scene's surfaces;
-- texts: one per action segment from the templates of scemos_jax/data/texts.py, naming the object and often
+  from the kinematic synthesiser (scemos_jax/synth/motion/), heights from the scene's surfaces;
+- texts: one per action segment from the templates of scemos_jax/synth/texts.py, naming the object and often
   its colour ("walk to the red chair", "sit down on the couch", "step up onto the platform"); each annotation
   also names its target object and interaction kind (scemos_jax/data/format.py).
 
@@ -30,13 +30,14 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from scemos_jax.data import synth_motion as sm
 from scemos_jax.data.format import Dataset, DatasetWriter
-from scemos_jax.data.texts import describe
-from scemos_jax.scene import navigation as nav
 from scemos_jax.scene.meta import SceneMeta, SceneObject
-from scemos_jax.scene.rooms import CLIMB_LABELS, SEAT_LABELS, RoomConfig, generate_room, scene_boxes
 from scemos_jax.skeleton import ANKLE_HEIGHT, FOOT_JOINTS, JOINT
+from scemos_jax.synth import motion as sm
+from scemos_jax.synth import navigation as nav
+from scemos_jax.synth.furniture import scene_boxes
+from scemos_jax.synth.rooms import CLIMB_LABELS, SEAT_LABELS, RoomConfig, generate_room
+from scemos_jax.synth.texts import describe
 
 
 @dataclasses.dataclass(frozen=True)
