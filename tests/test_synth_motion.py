@@ -16,7 +16,7 @@ from scemos_jax import rotations as R
 from scemos_jax.motion import FPS
 from scemos_jax.skeleton import ANKLE_HEIGHT, FOOT_JOINTS, JOINT, bone_lengths, forward_kinematics
 from scemos_jax.synth import motion as S
-from scemos_jax.synth.motion.builder import _wrap
+from scemos_jax.synth.motion.kinematics import _wrap
 
 PLATFORM = (1.8, 3.0, -1.0, 1.0)  # x0, x1, z0, z1
 SEAT = (-2.25, -1.75, 0.25, 0.75)  # a 0.5 m seat box centred on (-2, 0.5), front edge at x = -1.75
