@@ -212,8 +212,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = data.add_parser("prepare", help="height rasters, BEV view features and text features (cached, resumable)")
     q.add_argument("dir", type=Path)
-    q.add_argument("--image-encoder", type=Path, default=None,
-                   help="DINOv2 ONNX file, or dinov2-imgfocus / efficientnet-lite0 (default: built-in stand-in)")
+    q.add_argument(
+        "--image-encoder",
+        type=Path,
+        default=None,
+        help="DINOv2 ONNX file, or dinov2-imgfocus / efficientnet-lite0 (default: built-in stand-in)",
+    )
     q.add_argument("--text-encoder", type=Path, default=None, help="T5 ONNX file (default: MiniLM-L3, offline)")
     q.add_argument("--tokenizer", type=Path, default=None, help="tokenizer.json of --text-encoder")
     q.add_argument("--view-cell", type=float, default=0.5, help="one BEV view per visited cell of this size (m)")
@@ -325,8 +329,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--size", default="demo", choices=("demo", "cpu"),
                    help="demo: `make demo` (~15 min); cpu: the CPU recipe (more rooms, ego view; ~2 h)")  # fmt: skip
-    q.add_argument("--goal-weight", type=float, default=None,
-                   help="weight of the planner's auxiliary goal loss (default: the size's; 0 = the paper's planner)")
+    q.add_argument(
+        "--goal-weight",
+        type=float,
+        default=None,
+        help="weight of the planner's auxiliary goal loss (default: the size's; 0 = the paper's planner)",
+    )
     q.set_defaults(func=cmd_demo)
     return p
 

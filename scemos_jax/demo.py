@@ -146,8 +146,12 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     features = [f"--config.features.image_encoder={image_encoder.id}", f"--config.features.view={cfg.view}"]
     stages = (
         ("tokenizer", train_tokenizer_main, cfg.tokenizer, [*d, f"--config.train.steps={cfg.tokenizer_steps}"]),
-        ("planner", train_planner_main, cfg.planner,
-         [f"--config.train.steps={cfg.planner_steps}", f"--config.model.goal_weight={cfg.goal_weight}", *features]),
+        (
+            "planner",
+            train_planner_main,
+            cfg.planner,
+            [f"--config.train.steps={cfg.planner_steps}", f"--config.model.goal_weight={cfg.goal_weight}", *features],
+        ),
         ("refiner", train_refiner_main, cfg.refiner, [*d, f"--config.train.steps={cfg.refiner_steps}"]),
     )
     for k, (name, fn, spec, overrides) in enumerate(stages):
@@ -247,8 +251,9 @@ def _markdown(r: dict) -> str:
 SIZES = {
     "demo": DemoConfig(),
     # the goal head: goal accuracy 0.159 against 0.114 without it on this size's world (experiments/generation)
-    "cpu": DemoConfig(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500,
-                      goal_weight=1.0),
+    "cpu": DemoConfig(
+        num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0
+    ),
 }
 
 __all__ = ["SIZES", "DemoConfig", "run_demo"]
