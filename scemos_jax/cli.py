@@ -37,7 +37,7 @@ def cmd_import_trumans(args) -> int:
 
 
 def cmd_data_synth(args) -> int:
-    from scemos_jax.data.world import WorldConfig, build_world
+    from scemos_jax.synth.world import WorldConfig, build_world
 
     cfg = WorldConfig(num_scenes=args.scenes, sequences_per_scene=args.sequences_per_scene, seconds=tuple(args.seconds))
     ds = build_world(args.out, cfg, seed=args.seed, overwrite=args.overwrite, progress=True)
@@ -348,8 +348,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--size", default="demo", choices=("demo", "cpu"),
                    help="demo: `make demo` (~15 min); cpu: the CPU recipe (more rooms, ego view; ~2 h)")  # fmt: skip
-    q.add_argument("--goal-weight", type=float, default=None,
-                   help="weight of the planner's auxiliary goal loss (default: the size's; 0 = the paper's planner)")
+    q.add_argument(
+        "--goal-weight",
+        type=float,
+        default=None,
+        help="weight of the planner's auxiliary goal loss (default: the size's; 0 = the paper's planner)",
+    )
     q.set_defaults(func=cmd_demo)
     return p
 

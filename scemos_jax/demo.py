@@ -70,7 +70,7 @@ def _last_metrics(workdir: Path) -> dict:
 
 def _prompts(ds, scene: str, rng: np.random.Generator, n: int) -> list[tuple[str, str]]:
     """(prompt, object name) pairs naming furniture of ``scene``, from the world's own templates."""
-    from scemos_jax.data.texts import describe
+    from scemos_jax.synth.texts import describe
 
     meta = ds.scene_meta(scene)
     furniture = [o for o in meta.objects if o.label not in ("floor", "wall")]
@@ -96,11 +96,11 @@ def _distance_to_object(meta, name: str, xz) -> float:
 def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     from scemos_jax import viz
     from scemos_jax.data.format import DatasetError, load_dataset, summary_text
-    from scemos_jax.data.world import WorldConfig, build_world
     from scemos_jax.evaluation.tokenizer_eval import eval_path, eval_tokenizer_main
     from scemos_jax.features.cache import prepare
     from scemos_jax.generation import Generator
     from scemos_jax.scene.mesh import load_scene_mesh
+    from scemos_jax.synth.world import WorldConfig, build_world
     from scemos_jax.training.planner_run import train_planner_main
     from scemos_jax.training.refiner_run import train_refiner_main
     from scemos_jax.training.tokenizer_run import train_tokenizer_main
@@ -146,8 +146,12 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     features = [f"--config.features.image_encoder={image_encoder.id}", f"--config.features.view={cfg.view}"]
     stages = (
         ("tokenizer", train_tokenizer_main, cfg.tokenizer, [*d, f"--config.train.steps={cfg.tokenizer_steps}"]),
-        ("planner", train_planner_main, cfg.planner,
-         [f"--config.train.steps={cfg.planner_steps}", f"--config.model.goal_weight={cfg.goal_weight}", *features]),
+        (
+            "planner",
+            train_planner_main,
+            cfg.planner,
+            [f"--config.train.steps={cfg.planner_steps}", f"--config.model.goal_weight={cfg.goal_weight}", *features],
+        ),
         ("refiner", train_refiner_main, cfg.refiner, [*d, f"--config.train.steps={cfg.refiner_steps}"]),
     )
     for k, (name, fn, spec, overrides) in enumerate(stages):
@@ -247,8 +251,9 @@ def _markdown(r: dict) -> str:
 SIZES = {
     "demo": DemoConfig(),
     # the goal head: goal accuracy 0.159 against 0.114 without it on this size's world (experiments/generation)
-    "cpu": DemoConfig(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500,
-                      goal_weight=1.0),
+    "cpu": DemoConfig(
+        num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0
+    ),
 }
 
 __all__ = ["SIZES", "DemoConfig", "run_demo"]
