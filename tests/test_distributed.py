@@ -15,7 +15,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from scemos_jax.data.world import WorldConfig, build_world
+from scemos_jax.synth.world import WorldConfig, build_world
 
 pytestmark = pytest.mark.slow
 
