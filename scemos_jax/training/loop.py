@@ -384,6 +384,7 @@ class Trainer:
             # The first batch serves both to build the state and as the first training batch, so the data
             # position is the same whether the state comes from init or from a checkpoint.
             batch = shard_batch(array_fields(next(self.loader)), mesh)
+
             def init_fn(k, b, c):
                 return _strong(self.stage.init_state(k, b, c))
 
