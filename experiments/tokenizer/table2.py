@@ -208,6 +208,8 @@ CLAIMS = (
     ("... while raising contact", "full", ">", "A1", "contact", "all"),
     ("... and lowering mean penetration", "full", "<", "A1", "penetration_scene_mean_mm", "all"),
     ("... and max penetration", "full", "<", "A1", "penetration_scene_max_mm", "all"),
+    ("(the same, MPJPE global: the root path included)", "full", "<", "A1", "mpjpe_mm", "all"),
+    ("(the same, root height)", "full", "<", "A1", "root_height_error_mm", "all"),
     ("(the same, interaction windows) MPJPE", "full", "<", "A1", "mpjpe_local_mm", "interaction"),
     ("(the same, interaction windows) root height", "full", "<", "A1", "root_height_error_mm", "interaction"),
     ("(the same, interaction windows) contact", "full", ">", "A1", "contact", "interaction"),
@@ -327,7 +329,7 @@ def render(records, step: int = TABLE_STEPS) -> str:
         lines.append(f"| {ROW_LABELS[row]} | {len(recs)} | " + " | ".join(cells) + " |")
 
     steps = sorted({r["step"] for r in records if r["row"] in ("full", "A1")})
-    curve_keys = ("mpjpe_local_mm", "mpjve_mm", "contact", "penetration_scene_mean_mm")
+    curve_keys = ("mpjpe_local_mm", "mpjpe_mm", "mpjve_mm", "contact", "penetration_scene_mean_mm")
     lines += ["", "Training length: ours - A1, paired by world and seed (negative: ours lower), mean ± 95 % "
               "interval, and ours / A1 alone:", ""]  # fmt: skip
     lines += ["| steps | pairs | " + " | ".join(f"{_label(k)}: ours - A1" for k in curve_keys) + " | "
