@@ -51,7 +51,8 @@ def plan(worlds=WORLDS, seeds=SEEDS, curve_steps=CURVE_STEPS, table_steps=TABLE_
     """The runs in the order they are trained: ``(row, world, seed, steps to evaluate)``.
 
     First ours and A1 on every world and seed up to the table's length (with the shorter curve points), then
-    the curve's longer points for the ``(world, seed)`` pairs of ``long_runs``, then the other rows."""
+    the curve's longer points for the ``(world, seed)`` pairs of ``long_runs``, then the other rows, seed by
+    seed and world by world, so that a run stopped early leaves every row with the same pairs."""
     short = tuple(s for s in curve_steps if s <= table_steps)
     longer = tuple(s for s in curve_steps if s > table_steps)
     first = [(r, w, s, short) for r in curve_rows for w in worlds for s in seeds]
@@ -60,7 +61,7 @@ def plan(worlds=WORLDS, seeds=SEEDS, curve_steps=CURVE_STEPS, table_steps=TABLE_
     out = list(first)
     if longer:
         out += [(r, w, s, longer) for r in curve_rows for w, s in long_runs]
-    out += [(r, w, s, (table_steps,)) for r in rows if r not in curve_rows for w in worlds for s in seeds]
+    out += [(r, w, s, (table_steps,)) for s in seeds for w in worlds for r in rows if r not in curve_rows]
     return out
 
 
@@ -106,9 +107,29 @@ def _checkpoint_steps(workdir: Path) -> set[int]:
     return {int(p.name) for p in d.iterdir() if p.name.isdigit()} if d.is_dir() else set()
 
 
+def run_dir(out: Path, row: str, world: int, seed: int) -> Path:
+    return out / "runs" / f"{row}-w{world}-s{seed}"
+
+
+def _trained_elsewhere() -> set[str]:
+    """The workdirs some live process is training now (``scemos_jax.cli train ... --workdir DIR``; read from
+    /proc, empty where there is none): another driver's runs, which this one must not train again."""
+    found = set()
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            args = cmdline.read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"scemos_jax.cli" in args and b"train" in args and b"--workdir" in args:
+            i = args.index(b"--workdir")
+            if i + 1 < len(args):
+                found.add(str(Path(args[i + 1].decode()).resolve()))
+    return found
+
+
 def run_one(out: Path, row: str, world: int, seed: int, steps: tuple[int, ...], core: int | None,
             train_only: bool) -> None:  # fmt: skip
-    workdir = out / "runs" / f"{row}-w{world}-s{seed}"
+    workdir = run_dir(out, row, world, seed)
     log = out / "logs" / f"{row}-w{world}-s{seed}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     todo = [k for k in steps if not result_path(row, world, seed, k).exists()]
@@ -160,8 +181,10 @@ def run_all(out: Path, jobs: int, train_only: bool, runs=None) -> None:
 
     def lane(core):
         while True:
-            with lock:  # the next job whose run folder no other lane is training
-                free = [ij for ij in pending if ij[1][:3] not in busy]
+            with lock:  # the next job whose run folder no other lane, and no other process, is training
+                elsewhere = _trained_elsewhere()
+                free = [ij for ij in pending if ij[1][:3] not in busy
+                        and str(run_dir(out, *ij[1][:3]).resolve()) not in elsewhere]  # fmt: skip
                 if not pending:
                     return
                 if free:
