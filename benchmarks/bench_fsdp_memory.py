@@ -30,8 +30,9 @@ def main() -> None:
     from benchmarks.bench_tokenizer import synthetic_inputs
     from experiments.planner.default import get_config
     from experiments.tokenizer.common import experiment_config
+    from scemos_jax.training.optim import OptimConfig
     from scemos_jax.training.planner_run import planner_config
-    from scemos_jax.training.planner_stage import OptimConfig, PlannerStage, random_planner_batch
+    from scemos_jax.training.planner_stage import PlannerStage, random_planner_batch
     from scemos_jax.training.sharding import make_mesh, state_shardings
     from scemos_jax.training.tokenizer_run import optim_config, tokenizer_config
     from scemos_jax.training.tokenizer_stage import TokenizerStage
@@ -47,7 +48,7 @@ def main() -> None:
     def planner_state():
         cfg = planner_config(get_config("paper"), codebook_size=1024, max_tokens=20, text_dim=384, image_dim=388,
                              image_patches=49)  # fmt: skip
-        stage = PlannerStage(cfg, OptimConfig(warmup_steps=10, total_steps=1000))
+        stage = PlannerStage(cfg, OptimConfig.cosine(warmup_steps=10, total_steps=1000))
         batch = random_planner_batch(cfg, 4, text_len=cfg.max_text_tokens)
         return jax.eval_shape(stage.init_state, jax.random.key(0), batch)
 

@@ -27,8 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, f
 
 from experiments.planner.default import get_config
 from scemos_jax.models.planner import generate
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.planner_run import planner_config
-from scemos_jax.training.planner_stage import OptimConfig, PlannerStage, random_planner_batch
+from scemos_jax.training.planner_stage import PlannerStage, random_planner_batch
 
 SIZE_ARGS = {"paper": "paper", "cpu": "demo"}
 
@@ -48,7 +49,7 @@ def bench(size: str, dtype: str, steps: int, repeats: int) -> dict:
     config.model.dtype = dtype
     cfg = planner_config(config, codebook_size=1024, max_tokens=20, text_dim=384, image_dim=388, image_patches=49)
     bs = int(config.train.batch_size)
-    stage = PlannerStage(cfg, OptimConfig(warmup_steps=10, total_steps=1000))
+    stage = PlannerStage(cfg, OptimConfig.cosine(warmup_steps=10, total_steps=1000))
     batch = jax.device_put(random_planner_batch(cfg, bs, text_len=cfg.max_text_tokens))
     state = stage.init_state(jax.random.key(0), batch)
     step = jax.jit(stage.train_step, donate_argnums=0)

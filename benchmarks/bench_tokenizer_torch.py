@@ -37,8 +37,8 @@ import bench_tokenizer
 
 from experiments.tokenizer.common import experiment_config
 from scemos_jax.models.tokenizer import LOSS_GROUPS, TokenizerConfig
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.tokenizer_run import optim_config, tokenizer_config
-from scemos_jax.training.tokenizer_stage import OptimConfig
 
 
 def flax_init(module: nn.Module) -> None:

@@ -15,8 +15,8 @@ from scemos_jax.models.planner import (
     sample_drop_masks,
     teacher_forcing,
 )
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.planner_stage import (
-    OptimConfig,
     PlannerStage,
     check_planner_batch,
     planner_batch_spec,
@@ -294,7 +294,7 @@ def test_training_memorises_sequences():
     """150 steps on 4 fixed sequences with distinct prompts: the loss falls from ~log(V) to ~0 and
     greedy decoding of each prompt reproduces its own sequence followed by END."""
     cfg = tiny(dropout=0.0, cond_drop_prob=0.0)
-    stage = PlannerStage(cfg, OptimConfig(lr=5e-3, warmup_steps=10, total_steps=150, weight_decay=0.0))
+    stage = PlannerStage(cfg, OptimConfig.cosine(lr=5e-3, warmup_steps=10, total_steps=150, weight_decay=0.0))
     batch = random_planner_batch(cfg, 4, seed=1)
     batch["tokens"] = np.array([[1, 2, 3, 4, 5, 6], [6, 5, 4, 3, 2, 1], [7, 7, 8, 8, 9, 9], [0, 15, 0, 15, 0, 15]],
                                np.int32)  # fmt: skip
@@ -342,7 +342,7 @@ def test_goal_head_learns_from_the_view_and_ignores_rows_without_a_goal():
     function of the image input, the error falls far below the spread of the goals; rows whose goal_mask is
     False contribute nothing; the token logits and generation do not depend on the head."""
     cfg = tiny(goal_weight=1.0, cond_drop_prob=0.0)
-    stage = PlannerStage(cfg, OptimConfig(lr=3e-3, warmup_steps=10, total_steps=300, weight_decay=0.0))
+    stage = PlannerStage(cfg, OptimConfig.cosine(lr=3e-3, warmup_steps=10, total_steps=300, weight_decay=0.0))
     batch = random_planner_batch(cfg, 8, seed=2)
     batch["goal"] = (3.0 * batch["image"][:, 0, :2]).astype(np.float32)  # metres, a function of the view
     batch["goal_mask"] = np.arange(8) < 6
@@ -397,7 +397,7 @@ def test_bfloat16_computation_matches_float32(conditioning):
     plan = generate(MotionPlanner(bf16), params, text, image, jax.random.PRNGKey(1), text_mask=mask,
                     guidance_scale=2.0)  # fmt: skip
     assert plan.tokens.shape == (B, bf16.max_tokens)
-    stage = PlannerStage(bf16, OptimConfig(lr=1e-3, warmup_steps=1, total_steps=10))
+    stage = PlannerStage(bf16, OptimConfig.cosine(lr=1e-3, warmup_steps=1, total_steps=10))
     batch = random_planner_batch(bf16, 4, seed=3)
     state = stage.init_state(jax.random.PRNGKey(0), batch)
     state, metrics = jax.jit(stage.train_step)(state, batch, jax.random.PRNGKey(2), None)

@@ -19,7 +19,7 @@ from scemos_jax.models.refiner import (
     trajectory_loss,
 )
 from scemos_jax.skeleton import ANKLE_HEIGHT, FOOT_JOINTS, JOINT, NUM_JOINTS, forward_kinematics
-from scemos_jax.training.planner_stage import OptimConfig
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.refiner_stage import RefinerStage, refiner_context
 
 pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
@@ -166,7 +166,7 @@ def test_refiner_removes_foot_sliding(ds):
     and per-frame noise; refining must bring foot sliding and root error back down."""
     stage = RefinerStage(
         RefinerConfig(channels=32, num_blocks=1, kernel_size=5),
-        OptimConfig(lr=3e-3, warmup_steps=20, total_steps=300, weight_decay=0.0),
+        OptimConfig.cosine(lr=3e-3, warmup_steps=20, total_steps=300, weight_decay=0.0),
     )
     loader = WindowLoader(ds, "train", 16, seed=0)
     ctx = refiner_context(ds.normalizer)

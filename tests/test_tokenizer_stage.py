@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from helpers import write_walk_dataset
 
@@ -14,7 +15,8 @@ from scemos_jax.models.tokenizer import TokenizerConfig, token_cue_frames
 from scemos_jax.scene.heightmap import heightmap_from_raster
 from scemos_jax.scene.occupancy import OccupancyGrid, OccupancyStack
 from scemos_jax.scene.raster import HeightRaster, RasterStack
-from scemos_jax.training.tokenizer_stage import OptimConfig, TokenizerStage, _mpjpe_mm
+from scemos_jax.training.optim import OptimConfig
+from scemos_jax.training.tokenizer_stage import TokenizerStage, _mpjpe_mm
 
 pytestmark = pytest.mark.slow  # model and training tests: `make test`, not the unit tier (test-fast)
 
@@ -141,3 +143,31 @@ def test_optimizer_settings():
     with pytest.raises(ValueError, match="OptimConfig"):
         OptimConfig(lr=0.0).make()
     assert dataclasses.asdict(OptimConfig())["lr"] == 1e-5  # the paper's learning rate
+
+
+def test_one_optimiser_config_for_every_stage():
+    """The class defaults are the tokenizer's (Adam, constant lr); ``cosine()`` the other stages' (AdamW, warm-up
+    then cosine decay); a config saved before the stages shared the class resumes under it."""
+    from scemos_jax.training.loop import _implicit
+
+    grads, params = {"w": jnp.array([0.3, -0.4, 0.1])}, {"w": jnp.ones(3)}
+    with jax.numpy_dtype_promotion("standard"):
+        for cfg, ref in ((OptimConfig(lr=1e-3), optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-3))),
+                         (OptimConfig(lr=1e-3, clip_norm=0.0, b2=0.99), optax.adam(1e-3, b2=0.99))):  # fmt: skip
+            tx, state, ref_state = cfg.make(), cfg.make().init(params), ref.init(params)
+            for _ in range(3):  # the tokenizer's optimiser is exactly optax's Adam (checkpoints keep their layout)
+                up, state = tx.update(grads, state, params)
+                ref_up, ref_state = ref.update(grads, ref_state, params)
+                np.testing.assert_array_equal(np.asarray(up["w"]), np.asarray(ref_up["w"]))
+            assert jax.tree.structure(state) == jax.tree.structure(ref_state)
+    cos = OptimConfig.cosine(lr=1e-3, warmup_steps=10, total_steps=110, final_lr_ratio=0.1)
+    lr = cos.schedule()
+    assert (cos.b2, cos.weight_decay) == (0.99, 0.01)
+    np.testing.assert_allclose([float(lr(jnp.int32(c))) for c in (0, 5, 10, 60, 110, 500)],
+                               [0.0, 5e-4, 1e-3, 5.5e-4, 1e-4, 1e-4], rtol=1e-5)  # fmt: skip
+    assert OptimConfig().schedule() == 1e-5 and OptimConfig().total_steps == 0
+    with pytest.raises(ValueError, match="total_steps"):
+        OptimConfig(warmup_steps=10, total_steps=5)
+    # resuming a tokenizer run whose saved config predates the shared class (no total_steps / final_lr_ratio)
+    assert _implicit("optim.total_steps", "<absent>", 0) and _implicit("optim.final_lr_ratio", "<absent>", 0.01)
+    assert not _implicit("optim.total_steps", "<absent>", 500) and not _implicit("model.width", "<absent>", 0)

@@ -25,7 +25,7 @@ from ml_collections import ConfigDict
 
 from scemos_jax.config import base_config
 from scemos_jax.models.evaluator import EvaluatorConfig
-from scemos_jax.training.planner_stage import OptimConfig
+from scemos_jax.training.optim import OptimConfig
 
 ARGS = (None, "paper", "cpu", "tiny")
 _SIZES = {
@@ -51,7 +51,7 @@ def get_config(arg=None):
     if arg not in ARGS:
         raise ValueError(f"unknown config argument {arg!r}; expected one of {[a for a in ARGS if a]} or none")
     size = _SIZES["paper" if arg is None else arg]
-    optim = dataclasses.asdict(OptimConfig())
+    optim = dataclasses.asdict(OptimConfig.cosine())
     optim.update(size["optim"], total_steps=0)  # 0: the run's train.steps, fixed when it starts
     c = base_config()
     c.name = "evaluator"

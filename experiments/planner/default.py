@@ -25,8 +25,8 @@ from ml_collections import ConfigDict
 
 from scemos_jax.config import base_config
 from scemos_jax.models.planner import PlannerConfig
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.planner_run import DERIVED_FIELDS
-from scemos_jax.training.planner_stage import OptimConfig
 
 ARGS = (None, "paper", "demo", "tiny")
 _SIZES = {
@@ -53,7 +53,7 @@ def get_config(arg=None):
         raise ValueError(f"unknown config argument {arg!r}; expected one of {[a for a in ARGS if a]} or none")
     size = _SIZES["paper" if arg is None else arg]
     model = {k: v for k, v in dataclasses.asdict(PlannerConfig(**size["model"])).items() if k not in DERIVED_FIELDS}
-    optim = dataclasses.asdict(OptimConfig())
+    optim = dataclasses.asdict(OptimConfig.cosine())
     optim.update(size["optim"], total_steps=0)  # 0: the run's train.steps, fixed when it starts
     c = base_config()
     c.name = "planner"

@@ -26,7 +26,7 @@ from ml_collections import ConfigDict
 
 from scemos_jax.config import base_config
 from scemos_jax.models.tokenizer import TokenizerConfig
-from scemos_jax.training.tokenizer_stage import OptimConfig
+from scemos_jax.training.optim import OptimConfig
 
 ARGS = (None, "paper", "cpu", "tiny")
 ROW_NAMES = {

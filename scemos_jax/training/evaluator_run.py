@@ -13,7 +13,7 @@ Config fields (besides :func:`scemos_jax.config.base_config`'s)::
 
     name                    a label
     model.*                 :class:`~scemos_jax.models.evaluator.EvaluatorConfig` (``max_frames``: crop length)
-    optim.*                 :class:`~scemos_jax.training.planner_stage.OptimConfig` (total_steps 0 = train.steps)
+    optim.*                 :class:`~scemos_jax.training.optim.OptimConfig` (total_steps 0 = train.steps)
     features.text_encoder   id of the dataset's cached text features ("" = the one prepared cache)
 
 The stage's ``encoder_ids`` (saved in every checkpoint and compared on resume and by every evaluation) are

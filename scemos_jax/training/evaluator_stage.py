@@ -19,7 +19,7 @@ import optax
 
 from scemos_jax import motion
 from scemos_jax.models.evaluator import EvaluatorConfig, TextMotionEvaluator, contrastive_loss
-from scemos_jax.training.planner_stage import OptimConfig
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.state import TrainState
 
 STREAMS = {"dropout": 1}
@@ -53,7 +53,7 @@ class EvaluatorStage:
 
     def __init__(self, cfg: EvaluatorConfig | None = None, optim: OptimConfig | None = None):
         self.cfg = EvaluatorConfig() if cfg is None else cfg
-        self.optim = OptimConfig(lr=5e-4, warmup_steps=100, total_steps=5000) if optim is None else optim
+        self.optim = OptimConfig.cosine(lr=5e-4, warmup_steps=100, total_steps=5000) if optim is None else optim
         self.model = TextMotionEvaluator(self.cfg)
 
     def init_state(self, key: jax.Array, batch: dict, context: dict) -> TrainState:

@@ -51,6 +51,7 @@ from scemos_jax.config import (
 )
 from scemos_jax.training.checkpoint import Checkpointer, abstract_like
 from scemos_jax.training.metrics_log import MetricWriter
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.sharding import (
     batch_sharding,
     make_mesh,
@@ -325,6 +326,7 @@ class Trainer:
                 else:
                     saved, source = meta.get("config") or {}, f"{ckpt.directory} (step {latest} meta)"
                 diff = config_diff(saved, self.config, ignore=RESUMABLE_KEYS)
+                diff = {k: v for k, v in diff.items() if not _implicit(k, *v)}
                 if diff:
                     lines = "\n".join(
                         f"  {k}: {a!r} (saved) -> {b!r} (now)" for k, a, b in ((k, *v) for k, v in diff.items())
@@ -500,6 +502,16 @@ class Trainer:
             ckpt.close()
             for s, h in previous_handlers.items():
                 signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
+# Fields a config saved by an earlier version may lack, with the value they had implicitly: the shared optimiser's
+# defaults (the tokenizer's config had no total_steps / final_lr_ratio before the stages shared OptimConfig).
+IMPLICIT_DEFAULTS = {f"optim.{f.name}": f.default for f in dataclasses.fields(OptimConfig)}
+
+
+def _implicit(key: str, saved, now) -> bool:
+    """A key the saved config lacks and the current one sets to the value it had implicitly: no difference."""
+    return saved == "<absent>" and key in IMPLICIT_DEFAULTS and now == IMPLICIT_DEFAULTS[key]
 
 
 def _any_process(flag: bool) -> bool:

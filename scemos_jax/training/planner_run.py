@@ -19,7 +19,7 @@ Config fields read here (besides :func:`scemos_jax.config.base_config`'s ``train
                          caches and the tokenizer fix: codebook_size and max_tokens (the tokenizer's K and
                          tokens per window), text_dim (text cache), image_dim = view feature dim +
                          POSE_CHANNELS and image_patches (view cache)
-    optim.*              the fields of :class:`~scemos_jax.training.planner_stage.OptimConfig`;
+    optim.*              the fields of :class:`~scemos_jax.training.optim.OptimConfig`;
                          ``optim.total_steps`` 0 = ``train.steps`` when the run starts (kept on resume)
 
 ``data.path`` "" means the tokenizer's dataset; ``data.window`` must be the tokenizer's window. Fields left at
@@ -50,7 +50,8 @@ from scemos_jax.data.planner_data import POSE_CHANNELS, PlannerLoader
 from scemos_jax.data.windows import WindowLoader, window_index
 from scemos_jax.features.cache import CacheError, TextCache, ViewCache, find_text_cache, find_view_cache
 from scemos_jax.models.planner import PlannerConfig
-from scemos_jax.training.planner_stage import OptimConfig, PlannerStage, random_planner_batch
+from scemos_jax.training.optim import OptimConfig
+from scemos_jax.training.planner_stage import PlannerStage, random_planner_batch
 from scemos_jax.training.restore import (
     auto_overrides,
     checkpoint_steps,

@@ -23,16 +23,14 @@ The context is unused (pass None).
 RNG: ``key`` is the run's base key; the step folds in ``state.step`` and derives the named streams "dropout"
 and "cond" (classifier-free-guidance drop masks) from it, so a resumed run draws the same numbers.
 
-:class:`OptimConfig` (AdamW, linear warm-up then cosine decay, global-norm clipping, weight decay on dense
-kernels only) is shared with the refiner stage.
+:class:`~scemos_jax.training.optim.OptimConfig` (``OptimConfig.cosine()``: AdamW, linear warm-up then cosine
+decay, global-norm clipping, weight decay on dense kernels only) is the optimiser of every stage.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
-import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -46,59 +44,10 @@ from scemos_jax.models.planner import (
     planner_loss,
     teacher_forcing,
 )
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.state import TrainState
 
 STREAMS = {"dropout": 1, "cond": 2}  # named RNG streams, folded into the per-step key
-
-
-@dataclasses.dataclass(frozen=True)
-class OptimConfig:
-    """AdamW with linear warm-up from 0 to ``lr`` over ``warmup_steps``, then cosine decay to
-    ``lr * final_lr_ratio`` at ``total_steps``; gradients clipped to global norm ``clip_norm`` (0: off).
-    Weight decay applies to dense/conv kernels only (not biases, norms, embeddings, null vectors)."""
-
-    lr: float = 2e-4
-    warmup_steps: int = 1000
-    total_steps: int = 100_000
-    final_lr_ratio: float = 0.01
-    weight_decay: float = 0.01
-    b1: float = 0.9
-    b2: float = 0.99
-    clip_norm: float = 1.0
-
-    def __post_init__(self):
-        if not self.lr > 0 or self.warmup_steps < 0 or self.total_steps <= self.warmup_steps:
-            raise ValueError(
-                f"OptimConfig: need lr > 0 and 0 <= warmup_steps < total_steps, got lr={self.lr}, "
-                f"warmup_steps={self.warmup_steps}, total_steps={self.total_steps}"
-            )
-        if self.weight_decay < 0 or self.clip_norm < 0 or not 0 <= self.final_lr_ratio <= 1:
-            raise ValueError(f"OptimConfig: invalid settings {self}")
-
-    def schedule(self) -> optax.Schedule:
-        """Learning rate as a function of the update count (jittable; float32)."""
-        lr, warm, total = self.lr, self.warmup_steps, self.total_steps
-        final = lr * self.final_lr_ratio
-
-        def fn(count):
-            # written out (not optax.warmup_cosine_decay_schedule) to cast the int32 count explicitly: the
-            # project runs under jax_numpy_dtype_promotion="strict"
-            c = jnp.asarray(count).astype(jnp.float32)
-            progress = jnp.clip((c - warm) / (total - warm), 0.0, 1.0)
-            decayed = final + (lr - final) * 0.5 * (1.0 + jnp.cos(jnp.pi * progress))
-            return jnp.where(c < warm, lr * c / max(warm, 1), decayed)
-
-        return fn
-
-    def make(self) -> optax.GradientTransformation:
-        opt = optax.adamw(self.schedule(), self.b1, self.b2, weight_decay=self.weight_decay, mask=decay_mask)
-        return optax.chain(optax.clip_by_global_norm(self.clip_norm), opt) if self.clip_norm else opt
-
-
-def decay_mask(params):
-    """True on the leaves named "kernel" (dense and conv weights), False elsewhere."""
-    flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(params))
-    return flax.traverse_util.unflatten_dict({k: k[-1] == "kernel" for k in flat})
 
 
 def planner_batch_spec(cfg: PlannerConfig, batch_size: int, num_tokens: int | None = None,
@@ -157,7 +106,7 @@ class PlannerStage:
 
     def __init__(self, cfg: PlannerConfig, optim: OptimConfig | None = None):
         self.cfg = cfg
-        self.optim = OptimConfig() if optim is None else optim
+        self.optim = OptimConfig.cosine() if optim is None else optim
         self.model = MotionPlanner(cfg)
 
     def _inputs(self, batch: dict):

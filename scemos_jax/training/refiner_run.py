@@ -9,7 +9,7 @@ Config fields read here (besides :func:`scemos_jax.config.base_config`'s ``train
     name        a label for tables
     model.*     every field of :class:`~scemos_jax.models.refiner.RefinerConfig` (lambda_r / lambda_v weigh the
                 L1 root position (m) and velocity (m/s) terms; fps must be the dataset's)
-    optim.*     every field of :class:`~scemos_jax.training.planner_stage.OptimConfig`; ``optim.total_steps``
+    optim.*     every field of :class:`~scemos_jax.training.optim.OptimConfig`; ``optim.total_steps``
                 0 = ``train.steps`` when the run starts (kept on resume)
 
 ``data.path`` "" means the dataset of the sibling tokenizer run (``RUN/tokenizer/config.json`` beside

@@ -22,7 +22,7 @@ import optax
 
 from scemos_jax import motion
 from scemos_jax.models.refiner import RefinerConfig, TrajectoryRefiner, trajectory_loss
-from scemos_jax.training.planner_stage import OptimConfig
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.state import TrainState
 
 STREAMS = {"dropout": 1}
@@ -54,7 +54,7 @@ class RefinerStage:
 
     def __init__(self, cfg: RefinerConfig | None = None, optim: OptimConfig | None = None):
         self.cfg = RefinerConfig() if cfg is None else cfg
-        self.optim = OptimConfig(lr=1e-3, warmup_steps=200, total_steps=20_000) if optim is None else optim
+        self.optim = OptimConfig.cosine(lr=1e-3, warmup_steps=200, total_steps=20_000) if optim is None else optim
         self.model = TrajectoryRefiner(self.cfg)
 
     def init_state(self, key: jax.Array, batch: dict, context: dict) -> TrainState:

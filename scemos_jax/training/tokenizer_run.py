@@ -8,7 +8,7 @@ Config fields read here (besides :func:`scemos_jax.config.base_config`'s ``train
     name            the paper row ("ours", "A1", ...); only a label for tables
     model.*         every field of :class:`~scemos_jax.models.tokenizer.TokenizerConfig` (window in frames, extents
                     and heights in metres); ``model.window`` must equal ``data.window``
-    optim.*         every field of :class:`~scemos_jax.training.tokenizer_stage.OptimConfig`
+    optim.*         every field of :class:`~scemos_jax.training.optim.OptimConfig`
     scene.raster_cell     height-raster cell (metres) of the scenes the heightmaps are sampled from
     scene.occupancy_cell  voxel edge (metres) of the occupancy grids (A3, ``model.scene="voxel"``)
     scene.cache_dir       cache folder of the rasters (``rasters/``, shared with ``scemos data prepare``) and
@@ -40,7 +40,8 @@ from scemos_jax.config import ConfigError
 from scemos_jax.models.tokenizer import TokenizerConfig
 from scemos_jax.scene.occupancy import OccupancyStack, dataset_occupancy
 from scemos_jax.scene.raster import RasterStack, dataset_rasters
-from scemos_jax.training.tokenizer_stage import OptimConfig, TokenizerStage
+from scemos_jax.training.optim import OptimConfig
+from scemos_jax.training.tokenizer_stage import TokenizerStage
 
 CACHE_DIR_NAME = "cache"
 

@@ -20,8 +20,6 @@ RNG: ``key`` is the run's base key; the step folds in ``state.step`` and derives
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,33 +35,10 @@ from scemos_jax.models.tokenizer import (
     token_cue_points,
     tokenizer_loss,
 )
+from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.state import TrainState
 
 STREAMS = {"dropout": 1, "vq_reset": 2}  # named RNG streams, folded into the per-step key
-
-
-@dataclasses.dataclass(frozen=True)
-class OptimConfig:
-    """Adam(W) with global-norm clipping and an optional linear warm-up. Paper: Adam, lr 1e-5, batch 128."""
-
-    lr: float = 1e-5
-    b1: float = 0.9
-    b2: float = 0.999
-    weight_decay: float = 0.0
-    clip_norm: float = 1.0  # 0 disables clipping
-    warmup_steps: int = 0
-
-    def make(self) -> optax.GradientTransformation:
-        if not self.lr > 0 or self.clip_norm < 0 or self.warmup_steps < 0 or self.weight_decay < 0:
-            raise ValueError(f"OptimConfig: invalid settings {self}")
-        lr = self.lr
-        if self.warmup_steps:
-            lr = optax.linear_schedule(0.0, self.lr, self.warmup_steps)
-        if self.weight_decay:
-            opt = optax.adamw(lr, self.b1, self.b2, weight_decay=self.weight_decay)
-        else:
-            opt = optax.adam(lr, self.b1, self.b2)
-        return optax.chain(optax.clip_by_global_norm(self.clip_norm), opt) if self.clip_norm else opt
 
 
 class TokenizerStage:
