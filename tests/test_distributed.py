@@ -32,10 +32,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _train_cmd(world: Path, workdir: Path) -> list[str]:
+def _train_cmd(world: Path, workdir: Path, steps: int = STEPS) -> list[str]:
     return [sys.executable, "-m", "scemos_jax.cli", "train", "tokenizer",
             "--config", f"{ROOT / 'experiments/tokenizer/ours.py'}:tiny", "--workdir", str(workdir),
-            f"--config.data.path={world}", f"--config.train.steps={STEPS}", f"--config.train.ckpt_every={CKPT_EVERY}",
+            f"--config.data.path={world}", f"--config.train.steps={steps}", f"--config.train.ckpt_every={CKPT_EVERY}",
             "--config.train.log_every=1", "--config.train.keep_checkpoints=100", "--no-progress"]  # fmt: skip
 
 
@@ -45,11 +45,11 @@ def _env() -> dict:
     return env
 
 
-def _start_pair(world: Path, workdir: Path, logs: Path) -> list[subprocess.Popen]:
+def _start_pair(world: Path, workdir: Path, logs: Path, steps: int = STEPS) -> list[subprocess.Popen]:
     port = _free_port()
     procs = []
     for i in range(2):
-        cmd = [*_train_cmd(world, workdir), "--coordinator", f"localhost:{port}", "--num-processes", "2",
+        cmd = [*_train_cmd(world, workdir, steps), "--coordinator", f"localhost:{port}", "--num-processes", "2",
                "--process-id", str(i)]  # fmt: skip
         with open(logs / f"{workdir.name}-p{i}-{time.monotonic_ns()}.log", "w") as log:  # the child keeps its copy
             procs.append(subprocess.Popen(cmd, env=_env(), stdout=log, stderr=subprocess.STDOUT, cwd=logs))
@@ -119,3 +119,19 @@ def test_two_processes_train_like_one_and_resume_after_both_are_killed(world, tm
     meta_two = json.loads((two / "checkpoints" / str(STEPS) / "meta" / "metadata").read_text())
     assert meta_one["data"] == meta_two["data"]
     print(f"two-process test: {time.perf_counter() - t0:.1f} s (killed after step {killed_at[-1]})")
+
+
+def test_a_signal_to_one_process_stops_both_with_a_checkpoint(world, tmp_path):
+    """SIGTERM to process 1 alone: both processes agree at the next boundary, save one checkpoint and exit with
+    128 + SIGTERM, so neither is left waiting in a collective."""
+    run = tmp_path / "sig"
+    procs = _start_pair(world.root, run, tmp_path, steps=400)
+    deadline = time.monotonic() + 300
+    while not _steps(run) and time.monotonic() < deadline and all(p.poll() is None for p in procs):
+        time.sleep(0.02)
+    procs[1].send_signal(signal.SIGTERM)
+    codes = [p.wait(timeout=120) for p in procs]
+    assert codes == [128 + signal.SIGTERM] * 2, codes
+    stopped = _steps(run)[-1]
+    assert CKPT_EVERY <= stopped < 400  # the checkpoint written where both stopped, before the end
+    assert max(_losses(run)) == stopped  # process 0 logged up to the step both stopped at
