@@ -124,7 +124,7 @@ def test_plan_trains_ours_and_a1_first_and_every_row_on_every_world_and_seed():
     head = runs[:12]
     assert {r[0] for r in head} == {"full", "A1"} and all(r[3] == (1000, 3000) for r in head)
     assert {(r[1], r[2]) for r in head} == {(w, s) for w in table2.WORLDS for s in table2.SEEDS}
-    assert [r for r in runs if 10000 in r[3]] == [("full", 1, 0, (10000,)), ("A1", 1, 0, (10000,))]
+    assert [r for r in runs if 10000 in r[3]] == [(row, w, 0, (10000,)) for row in ("full", "A1") for w in (1, 2)]
     for row in table2.ROW_FILES:
         pairs = {(r[1], r[2]) for r in runs if r[0] == row and table2.TABLE_STEPS in r[3]}
         assert pairs == {(w, s) for w in table2.WORLDS for s in table2.SEEDS}, row

@@ -47,7 +47,7 @@ CKPT_EVERY = 1000
 
 
 def plan(worlds=WORLDS, seeds=SEEDS, curve_steps=CURVE_STEPS, table_steps=TABLE_STEPS, rows=tuple(ROW_FILES),
-         curve_rows=("full", "A1"), long_runs=((1, 0),)) -> list[tuple[str, int, int, tuple[int, ...]]]:  # fmt: skip
+         curve_rows=("full", "A1"), long_runs=((1, 0), (2, 0))) -> list[tuple[str, int, int, tuple[int, ...]]]:  # fmt: skip
     """The runs in the order they are trained: ``(row, world, seed, steps to evaluate)``.
 
     First ours and A1 on every world and seed up to the table's length (with the shorter curve points), then
