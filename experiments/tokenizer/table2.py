@@ -46,8 +46,11 @@ TABLE_STEPS = 3000
 CKPT_EVERY = 1000
 
 
+Run = tuple[str, int, int, tuple[int, ...]]  # (row, world seed, training seed, steps to evaluate)
+
+
 def plan(worlds=WORLDS, seeds=SEEDS, curve_steps=CURVE_STEPS, table_steps=TABLE_STEPS, rows=tuple(ROW_FILES),
-         curve_rows=("full", "A1"), long_runs=((1, 0), (2, 0))) -> list[tuple[str, int, int, tuple[int, ...]]]:  # fmt: skip
+         curve_rows=("full", "A1"), long_runs=((1, 0), (2, 0))) -> list[Run]:  # fmt: skip
     """The runs in the order they are trained: ``(row, world, seed, steps to evaluate)``.
 
     First ours and A1 on every world and seed up to the table's length (with the shorter curve points), then
