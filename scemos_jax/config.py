@@ -334,11 +334,14 @@ def flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+ABSENT = "<absent>"  # config_diff's value of a key one side lacks
+
+
 def config_diff(a: ConfigDict | Mapping, b: ConfigDict | Mapping, ignore: Iterable[str] = ()) -> dict[str, tuple]:
     """Dotted keys whose values differ between two configs -> (value in a, value in b); missing: ``<absent>``."""
     fa, fb = flatten(config_to_dict(a)), flatten(config_to_dict(b))
     ignore = set(ignore)
-    absent = "<absent>"
+    absent = ABSENT
     return {
         k: (fa.get(k, absent), fb.get(k, absent))
         for k in sorted(set(fa) | set(fb))

@@ -92,10 +92,11 @@ def main(argv=None) -> int:
     text = table()
     print(text)
     if args.readme:
-        readme = ROOT / "experiments" / "tokenizer" / "README.md"
-        start, end = "<!-- stems:start -->", "<!-- stems:end -->"
-        head, rest = readme.read_text().split(start, 1)
-        readme.write_text(f"{head}{start}\n{text}\n{end}{rest.split(end, 1)[1]}")
+        if str(ROOT) not in sys.path:
+            sys.path.insert(0, str(ROOT))
+        from experiments.tokenizer.table2 import write_readme
+
+        write_readme(text, block="stems")
     return 0
 
 

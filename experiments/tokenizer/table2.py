@@ -35,6 +35,11 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from scemos_jax import fileio  # noqa: E402
+
 RESULTS = ROOT / "experiments" / "tokenizer" / "results" / "table2"
 README = ROOT / "experiments" / "tokenizer" / "README.md"
 ROW_FILES = {"full": "ours.py", "A1": "a1_no_scene.py", "A2a": "a2a_grid16.py", "A2b": "a2b_grid64.py",
@@ -159,9 +164,7 @@ def run_one(out: Path, row: str, world: int, seed: int, steps: tuple[int, ...], 
         rec.update({"row": row, "world_seed": world, "train_seed": seed})
         for key in ("workdir", "dataset"):
             rec.pop(key, None)
-        tmp = dest.with_suffix(".tmp")
-        tmp.write_text(json.dumps(rec, indent=1) + "\n")
-        tmp.replace(dest)
+        fileio.write_json(dest, rec)
         print(f"[table2] evaluated {row} world {world} seed {seed} at {k}", flush=True)
 
 
@@ -297,8 +300,8 @@ def verdict(records, claim, step: int) -> dict:
     """The paired difference x - y (same world and seed) of a claim at ``step``, its interval and the verdict."""
     _, x, rel, y, key, group = claim
     a, b = select(records, x, step), select(records, y, step)
-    diffs = [value(a[k], key, group) - value(b[k], key, group) for k in sorted(set(a) & set(b))
-             if value(a[k], key, group) is not None and value(b[k], key, group) is not None]  # fmt: skip
+    pairs = [(value(a[k], key, group), value(b[k], key, group)) for k in sorted(set(a) & set(b))]
+    diffs = [u - v for u, v in pairs if u is not None and v is not None]
     mean, half, n = interval(diffs)
     if n < 2:
         word = "not measured" if n == 0 else "inconclusive (one pair)"
@@ -338,9 +341,8 @@ def render(records, step: int = TABLE_STEPS) -> str:
         lines.append(f"| {ROW_LABELS[row]} | {len(recs)} | " + " | ".join(cells) + " |")
     gts = [r.get("ground_truth") or {} for r in records if r["step"] == step and r["row"] == rows[0]] if rows else []
     if gts and all("penetration_scene_mean_mm" in g for g in gts):
-        gt_cells = {"contact": "contact", "penetration_scene_mean_mm": "penetration_scene_mean_mm",
-                    "penetration_scene_max_mm": "penetration_scene_max_mm"}  # fmt: skip
-        cells = [_cell(*interval([g[gt_cells[k]] for g in gts])[:2], f) if k in gt_cells else "0" if "mpj" in k
+        measured = ("contact", "penetration_scene_mean_mm", "penetration_scene_max_mm")  # the data's own
+        cells = [_cell(*interval([g[k] for g in gts])[:2], f) if k in measured else "0" if "mpj" in k
                  or "error" in k else "" for k, _, f, _ in METRICS]  # fmt: skip
         lines.append("| ground truth (metric floor) | | " + " | ".join(cells) + " |")
 
@@ -384,15 +386,14 @@ def render(records, step: int = TABLE_STEPS) -> str:
     return "\n".join(lines)
 
 
-def write_readme(text: str, readme: Path = README) -> None:
-    start, end = "<!-- table2:start -->", "<!-- table2:end -->"
+def write_readme(text: str, readme: Path = README, block: str = "table2") -> None:
+    """Replaces what stands between ``<!-- BLOCK:start -->`` and ``<!-- BLOCK:end -->`` in ``readme`` (atomically)."""
+    start, end = f"<!-- {block}:start -->", f"<!-- {block}:end -->"
     body = readme.read_text()
     if start not in body or end not in body:
         raise SystemExit(f"{readme}: the markers {start} / {end} are missing")
     head, rest = body.split(start, 1)
-    tmp = readme.with_suffix(".tmp")
-    tmp.write_text(f"{head}{start}\n{text}\n{end}{rest.split(end, 1)[1]}")
-    tmp.replace(readme)
+    fileio.write_bytes(readme, f"{head}{start}\n{text}\n{end}{rest.split(end, 1)[1]}".encode())
 
 
 def main(argv=None) -> int:

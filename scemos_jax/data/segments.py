@@ -135,18 +135,16 @@ class SegmentLoader(ProcessShard):
         self.step += 1
         return self.batch(self._local(idx), None if u is None else self._local(u))
 
-    def batch(self, idx: np.ndarray, crop: np.random.Generator | np.ndarray | None = None) -> dict[str, np.ndarray]:
+    def batch(self, idx: np.ndarray, crop: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """The batch of segments ``idx`` (rows of ``self.segments``), padded to this process's batch size;
-        ``crop`` (a Generator, or uniform draws in [0, 1) per row) places the crops of segments longer than
+        ``crop`` (uniform draws in [0, 1), one per row of ``idx``) places the crops of segments longer than
         ``max_frames`` (None: offset 0)."""
         idx = np.asarray(idx, np.int64)
         valid = len(idx)
         idx_full = pad_rows(idx, self.local_batch)
         seg = self.segments[idx_full]
         spare = np.maximum(seg[:, 2] - seg[:, 1] - self.max_frames, 0)
-        if isinstance(crop, np.random.Generator):
-            crop = crop.random(len(seg))
-        elif crop is not None:
+        if crop is not None:
             crop = np.concatenate([crop, np.zeros(len(seg) - len(crop))])  # the padding rows (masked)
         offsets = None if crop is None else np.floor(crop * (spare + 1)).astype(np.int64)
         feats, frames = segment_features(self.ds, seg, offsets, self.max_frames)

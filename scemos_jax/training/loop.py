@@ -40,6 +40,7 @@ from tqdm.auto import tqdm
 
 from scemos_jax import fileio
 from scemos_jax.config import (
+    ABSENT,
     ConfigError,
     base_config,
     config_diff,
@@ -511,7 +512,7 @@ IMPLICIT_DEFAULTS = {f"optim.{f.name}": f.default for f in dataclasses.fields(Op
 
 def _implicit(key: str, saved, now) -> bool:
     """A key the saved config lacks and the current one sets to the value it had implicitly: no difference."""
-    return saved == "<absent>" and key in IMPLICIT_DEFAULTS and now == IMPLICIT_DEFAULTS[key]
+    return saved == ABSENT and key in IMPLICIT_DEFAULTS and now == IMPLICIT_DEFAULTS[key]
 
 
 def _any_process(flag: bool) -> bool:
