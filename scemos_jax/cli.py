@@ -89,6 +89,18 @@ def cmd_data_prepare(args) -> int:
     return 0
 
 
+def cmd_data_grounding(args) -> int:
+    from scemos_jax.features.encoders import make_image_encoder
+    from scemos_jax.synth.grounding import GroundingSet, write
+
+    render = {"resolution": args.resolution, "spp": args.spp}
+    path = write(args.out, args.rooms, args.views_per_room, image_encoder=make_image_encoder(args.image_encoder),
+                 seed=args.seed, render_opts=render)  # fmt: skip
+    g = GroundingSet(path)
+    print(f"wrote {path}: {len(g)} examples, {len(g.features)} ego views of {args.rooms} rooms, {len(g.texts)} texts")
+    return 0
+
+
 def cmd_data_show_bev(args) -> int:
     from scemos_jax.scene.bev import show_bev
 
@@ -164,7 +176,7 @@ def cmd_eval_generation(args) -> int:
         args.run, args.evaluator, args.out, split=args.split, samples=args.samples, seed=args.seed,
         heading=args.heading, refine=False if args.no_refine else args.refine_mode, guidance=args.guidance,
         name=args.name,
-        progress=not args.no_progress, oracle=args.oracle_tokens,
+        progress=not args.no_progress, oracle=args.oracle_tokens, oracle_goal=args.oracle_goal,
     )  # fmt: skip
 
 
@@ -236,6 +248,16 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--resolution", type=int, default=224)
     q.add_argument("--spp", type=int, default=16)
     q.set_defaults(func=cmd_data_prepare)
+
+    q = data.add_parser("grounding", help="(ego view, text, target) examples from many rooms, for the goal head")
+    q.add_argument("--out", type=Path, required=True, help="the .npz to write")
+    q.add_argument("--rooms", type=int, default=240)
+    q.add_argument("--views-per-room", type=int, default=10)
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--image-encoder", type=Path, default=None, help="as for prepare (the planner's)")
+    q.add_argument("--resolution", type=int, default=224)
+    q.add_argument("--spp", type=int, default=16)
+    q.set_defaults(func=cmd_data_grounding)
 
     q = data.add_parser("show-bev", help="render the bird's-eye view of a scene for a character at x,z")
     q.add_argument("dir", type=Path)
@@ -318,6 +340,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--name", default=None, help="the row's label (default: the run folder's name)")
     q.add_argument("--oracle-tokens", action="store_true",
                    help="decode the tokenizer's codes of the true motion, not the planner's (ceiling)")  # fmt: skip
+    q.add_argument(
+        "--oracle-goal",
+        action="store_true",
+        help="tell a goal-input planner the true target, not its goal head's (the decoder's ceiling)",
+    )
     q.add_argument("--out", type=Path, required=True, help="result JSON (a .md table beside it)")
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=cmd_eval_generation)

@@ -43,6 +43,11 @@ class DemoConfig:
     refiner_steps: int = 400
     evaluator_steps: int = 400
     goal_weight: float = 0.0  # the planner's auxiliary goal loss (PlannerConfig.goal_weight; 0: the paper's)
+    goal_head: str = "token"  # PlannerConfig.goal_head: "token" or "view" (needs view="ego")
+    goal_input: bool = False  # PlannerConfig.goal_input: the view head's goal fed to the token decoder
+    # grounding examples for the view goal head (scemos data grounding): rooms x views per room (0: none)
+    grounding_rooms: int = 0
+    grounding_views: int = 10
     eval_samples: int = 0  # test annotations scored by the generation evaluation (0: all)
     prompts: int = 3
 
@@ -140,6 +145,18 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     render = {"view": cfg.view} if cfg.view != "corner" else {}
     report["prepare"] = timed("prepare", lambda: prepare(ds, image_encoder=image_encoder, render_opts=render))
 
+    goal = [f"--config.model.goal_weight={cfg.goal_weight}", f"--config.model.goal_head={cfg.goal_head}",
+            f"--config.model.goal_input={cfg.goal_input}"]  # fmt: skip
+    if cfg.grounding_rooms:
+        from scemos_jax.synth import grounding
+
+        ground = out / "grounding.npz"
+        if not ground.exists():
+            _log(f"2/6 drawing grounding examples ({cfg.grounding_rooms} rooms x {cfg.grounding_views} ego views)")
+            timed("grounding", lambda: grounding.write(ground, cfg.grounding_rooms, cfg.grounding_views,
+                                                       image_encoder=image_encoder, seed=cfg.seed))  # fmt: skip
+        goal.append(f"--config.data.grounding={ground.resolve()}")
+
     # 3-4. the three stages
     run = out / "run"
     d = [f"--config.data.path={data}"]
@@ -150,7 +167,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
             "planner",
             train_planner_main,
             cfg.planner,
-            [f"--config.train.steps={cfg.planner_steps}", f"--config.model.goal_weight={cfg.goal_weight}", *features],
+            [f"--config.train.steps={cfg.planner_steps}", *goal, *features],
         ),
         ("refiner", train_refiner_main, cfg.refiner, [*d, f"--config.train.steps={cfg.refiner_steps}"]),
     )

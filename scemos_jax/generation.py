@@ -23,6 +23,7 @@ metres, y up) of the user's; for a mesh file the height raster is computed on th
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -229,6 +230,9 @@ class GenerationResult:
     timings: dict  # seconds per stage, summed over segments
     bev: list  # the rendered view of each segment, uint8 [H, W, 3]
     fps: int = motion.FPS
+    # [S, 2] world (x, z) where the planner's goal head put the target at each segment's start (NaN without a
+    # view goal head, PlannerConfig.goal_head="view")
+    goals: np.ndarray | None = None
 
     def save(self, out: str | Path, scene: Scene | None = None, gif: bool = True) -> dict[str, str]:
         """Writes motion.npz, motion.bvh, motion.glb (with the scene's mesh when given), bev_<s>.png and (with the
@@ -244,7 +248,7 @@ class GenerationResult:
         files = {}
         write_npz(out / "motion.npz", positions=self.positions, rotations=self.rotations, contacts=self.contacts,
                   tokens=self.tokens, starts=self.starts, segment_frames=self.segment_frames,
-                  fps=np.int32(self.fps))  # fmt: skip
+                  fps=np.int32(self.fps), **({} if self.goals is None else {"goals": self.goals}))  # fmt: skip
         files["npz"] = str(out / "motion.npz")
         bvh.write_bvh(out / "motion.bvh", self.rotations, self.positions[:, 0], fps=self.fps)
         files["bvh"] = str(out / "motion.bvh")
@@ -321,22 +325,42 @@ class Generator:
                 )
         return image_encoder, text_encoder
 
-    def plan(self, text_features, image, key, *, guidance, temperature, top_k, greedy, prefix=None) -> np.ndarray:
+    def _text(self, text_features):
+        if self.plan_stage.cfg.text_input == "tokens":
+            return jnp.asarray(text_features.tokens, jnp.float32), jnp.asarray(text_features.mask)
+        return jnp.asarray(text_features.pooled, jnp.float32), None
+
+    def plan(self, text_features, image, key, *, guidance, temperature, top_k, greedy, prefix=None,
+             goal=None) -> np.ndarray:  # fmt: skip
         """Motion token indices [1, n] of one segment (always n codes: END is not allowed mid-motion), the first
-        ones forced to ``prefix`` [1, m] when given."""
+        ones forced to ``prefix`` [1, m] when given; ``goal`` [1, 2] (body-frame metres) replaces the goal head's
+        (goal-input planners; a diagnostic)."""
         from scemos_jax.models.planner import generate as planner_generate
 
         cfg = self.plan_stage.cfg
-        if cfg.text_input == "tokens":
-            text, mask = jnp.asarray(text_features.tokens, jnp.float32), jnp.asarray(text_features.mask)
-        else:
-            text, mask = jnp.asarray(text_features.pooled, jnp.float32), None
+        text, mask = self._text(text_features)
         plan = planner_generate(
             self.plan_stage.model, self.plan_state.params, text, jnp.asarray(image, jnp.float32), key,
             text_mask=mask, num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
-            top_k=top_k, greedy=greedy, allow_end=False, prefix_tokens=prefix,
+            top_k=top_k, greedy=greedy, allow_end=False, prefix_tokens=prefix, goal=goal,
         )  # fmt: skip
         return np.asarray(plan.tokens)
+
+    def predicted_goal(self, text_features, image) -> np.ndarray | None:
+        """[2] body-frame (x, z) metres where the goal head puts the target (None without a view goal head)."""
+        cfg = self.plan_stage.cfg
+        if cfg.goal_head != "view" or not (cfg.goal_weight > 0 or cfg.goal_input):
+            return None
+        text, mask = self._text(text_features)
+        goal, _ = self._goal_fn(self.plan_state.params, text, mask, jnp.asarray(image, jnp.float32))
+        return np.asarray(goal)[0]
+
+    @functools.cached_property
+    def _goal_fn(self):
+        from scemos_jax.models.planner import MotionPlanner
+
+        model = self.plan_stage.model
+        return jax.jit(lambda p, t, m, i: model.apply({"params": p}, t, m, i, method=MotionPlanner.predict_goal))
 
     def generate(
         self,
@@ -354,6 +378,7 @@ class Generator:
         allow_inside: bool = False,
         overlap: int = DEFAULT_OVERLAP,
         tokens: np.ndarray | None = None,
+        goal_at: tuple[float, float] | None = None,
     ) -> tuple[GenerationResult, Scene]:
         """Generates ``segments`` segments for ``text`` in ``scene`` (a scene id, a mesh file, or a :class:`Scene`
         already loaded with :func:`load_scene`) from ``start`` = (x, z, heading).
@@ -368,7 +393,9 @@ class Generator:
         is: seated for "stand up", on a step beside a wall). ``refine``: "horizontal" (the default) replaces
         the decoded root's ground-plane motion by the refiner's (the pelvis height stays the scene-aware
         decoder's), True / "all" the whole root trajectory, False keeps the decoder's. ``tokens`` [segments, n]
-        replaces the planner's tokens (a diagnostic: the evaluation's ground-truth-token oracle)."""
+        replaces the planner's tokens (a diagnostic: the evaluation's ground-truth-token oracle); ``goal_at``
+        (world x, z) replaces the goal head's target for planners that take a goal (a diagnostic: the
+        evaluation's true-goal oracle)."""
         from scemos_jax.data.planner_data import image_input, pose_channels
         from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
 
@@ -387,7 +414,7 @@ class Generator:
         text_f = self.text_encoder.encode([text.strip()])
         timings["encoders"] += time.perf_counter() - t
         key = jax.random.key(seed)
-        all_pos, all_rot, all_con, planned, starts, views, frames = [], [], [], [], [], [], []
+        all_pos, all_rot, all_con, planned, starts, views, frames, goals = [], [], [], [], [], [], [], []
         n_tok = self.tok_stage.cfg.num_tokens
         if not 0 <= overlap < n_tok:
             raise GenerationError(f"overlap must be in [0, {n_tok}) tokens, got {overlap}")
@@ -405,9 +432,19 @@ class Generator:
             timings["encoders"] += time.perf_counter() - t
             t = time.perf_counter()
             prefix = None if s == 0 or not overlap else planned[-1][None, -overlap:]
+            told = None
+            if goal_at is not None:  # the world point in this segment's body frame
+                told = R.rotate_y(np.array([goal_at[0] - x, 0.0, goal_at[1] - z]), -h)[None, [0, 2]]
+            body_goal = self.predicted_goal(text_f, image)
+            if body_goal is None:
+                goals.append((np.nan, np.nan))
+            else:
+                w = R.rotate_y(np.array([body_goal[0], 0.0, body_goal[1]], np.float64), h)
+                goals.append((x + w[0], z + w[2]))
             if tokens is None:
                 idx = self.plan(text_f, image, jax.random.fold_in(key, s), guidance=guidance,
-                                temperature=temperature, top_k=top_k, greedy=greedy, prefix=prefix)  # fmt: skip
+                                temperature=temperature, top_k=top_k, greedy=greedy, prefix=prefix,
+                                goal=told)  # fmt: skip
             else:
                 idx = np.asarray(tokens, np.int32)[s : s + 1]
             timings["plan"] += time.perf_counter() - t
@@ -455,6 +492,7 @@ class Generator:
             scene=sc.name,
             timings={k: round(v, 4) for k, v in timings.items()},
             bev=views,
+            goals=np.asarray(goals, np.float32),
         )
         return result, sc
 

@@ -133,4 +133,3 @@ def test_version_1_annotations_are_read_without_targets(ds_path, tmp_path):
     (old / "dataset.json").write_text(json.dumps(index))
     with pytest.raises(DatasetError, match=r"texts\[0\]' must be \[start, end, text\] \(format version 1\)"):
         load_dataset(old)
-

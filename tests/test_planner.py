@@ -402,3 +402,133 @@ def test_bfloat16_computation_matches_float32(conditioning):
     state = stage.init_state(jax.random.PRNGKey(0), batch)
     state, metrics = jax.jit(stage.train_step)(state, batch, jax.random.PRNGKey(2), None)
     assert np.isfinite(float(metrics["loss"])) and jax.tree.leaves(state.params)[0].dtype == jnp.float32
+
+
+# ----------------------------------------------------------------------------------------- the view goal head
+
+
+def test_ego_patch_table_is_where_the_ego_camera_sees_each_patch():
+    """The goal head's initial patch table: the floor point under each patch centre of the ego view, in the
+    view's frame (+z ahead = image up, +x left = image left), for any heading."""
+    from scemos_jax.models.planner import EGO_HALF_WIDTH_M, ego_patch_floor_xz
+    from scemos_jax.rotations import rotate_y
+    from scemos_jax.scene import bev
+
+    assert EGO_HALF_WIDTH_M == pytest.approx(bev.EGO_HEIGHT * np.tan(np.radians(bev.EGO_FOV / 2)))
+    table = ego_patch_floor_xz(7)
+    for h in (0.0, 2.0, -1.2):
+        cam = bev.ego_camera((0.5, -1.0), h, resolution=224)
+        for p, (x, z) in enumerate(table):
+            world = np.array([0.5, 0.0, -1.0]) + rotate_y(np.array([x, 0.0, z]), h)
+            (c, r), _ = cam.project(world)
+            assert (int(r // 32), int(c // 32)) == divmod(p, 7)
+            assert (c % 32, r % 32) == pytest.approx((16.0, 16.0), abs=1e-3)
+
+
+def test_view_to_body_inverts_the_pose_channels():
+    """A world point seen in a view's frame (render point, camera yaw) comes back in the body frame of the
+    window's start, as window_goals computes it."""
+    from scemos_jax.data.planner_data import POSE_CHANNELS as DATA_POSE_CHANNELS
+    from scemos_jax.data.planner_data import pose_channels
+    from scemos_jax.models.planner import POSE_CHANNELS, view_to_body
+    from scemos_jax.rotations import rotate_y
+
+    assert POSE_CHANNELS == DATA_POSE_CHANNELS
+    rng = np.random.default_rng(0)
+    start = np.concatenate([rng.uniform(-3, 3, (16, 2)), rng.uniform(-np.pi, np.pi, (16, 1))], axis=1)
+    view = start[:, :2] + rng.uniform(-0.25, 0.25, (16, 2))
+    yaw = start[:, 2] + rng.uniform(-0.4, 0.4, 16)
+    target = rng.uniform(-4, 4, (16, 2))
+    lift = lambda a: np.stack([a[:, 0], np.zeros(len(a)), a[:, 1]], -1)  # noqa: E731
+    in_view = rotate_y(lift(target - view), -yaw)[:, [0, 2]]
+    want = rotate_y(lift(target - start[:, :2]), -start[:, 2])[:, [0, 2]]
+    got = view_to_body(jnp.asarray(in_view), jnp.asarray(pose_channels(start, view, yaw)))
+    np.testing.assert_allclose(np.asarray(got), want, atol=1e-5)
+
+
+def _ground_batch(cfg, n=32, seed=0):
+    """Images whose patch under the goal's floor point carries a marker feature, texts that are noise: the
+    head must find the marked patch (rows get the identity pose)."""
+    rng = np.random.default_rng(seed)
+    batch = random_planner_batch(cfg, n, seed=seed)
+    batch["image"][..., -4:] = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
+    batch["image"][..., : cfg.image_dim - 4] = 0.1 * rng.standard_normal((n, cfg.image_patches, cfg.image_dim - 4))
+    from scemos_jax.models.planner import ego_patch_floor_xz
+
+    table = ego_patch_floor_xz(int(np.sqrt(cfg.image_patches)))
+    cell = rng.integers(0, cfg.image_patches, n)
+    batch["image"][np.arange(n), cell, 0] = 3.0
+    batch["goal"] = table[cell].astype(np.float32)
+    batch["goal_mask"] = np.ones(n, bool)
+    return batch
+
+
+def test_view_goal_head_finds_the_marked_patch_and_feeds_the_decoder():
+    """goal_head="view": trained on goals marked in the image, the head locates them in new images (not
+    memorised); with goal_input the goal is one more prefix slot: the cached decoder equals the full forward,
+    a told goal changes the plan's logits, and a row that drops its condition ignores the goal."""
+    cfg = tiny(goal_weight=1.0, goal_head="view", goal_input=True, image_patches=9, cond_drop_prob=0.0)
+    stage = PlannerStage(cfg, OptimConfig.cosine(lr=3e-3, warmup_steps=1, total_steps=300))
+    batch = _ground_batch(cfg, seed=0)
+    state = stage.init_state(jax.random.key(0), batch)
+    assert {"grounding", "goal_proj", "null_goal", "goal_slot"} <= set(state.params)
+    step = jax.jit(stage.train_step)
+    for i in range(300):
+        state, _ = step(state, _ground_batch(cfg, seed=i), jax.random.key(1))
+    new = _ground_batch(cfg, seed=10_000)
+    text, mask = jnp.asarray(new["text_tokens"]), jnp.asarray(new["text_mask"])
+    goal, att = stage.model.apply({"params": state.params}, text, mask, jnp.asarray(new["image"]),
+                                  method=MotionPlanner.predict_goal)  # fmt: skip
+    err = np.linalg.norm(np.asarray(goal) - new["goal"], axis=-1)
+    spread = np.linalg.norm(new["goal"] - new["goal"].mean(0), axis=-1).mean()
+    assert err.mean() < 0.25 * spread
+    assert att.shape == (32, 9) and np.allclose(np.asarray(att).sum(-1), 1.0, atol=1e-5)
+
+    image = jnp.asarray(new["image"][:B])
+    plan = generate(stage.model, state.params, text[:B], image, jax.random.key(0), text_mask=mask[:B],
+                    num_tokens=4, return_logits=True, allow_end=False)  # fmt: skip
+    inputs = jnp.concatenate([jnp.full((B, 1), cfg.start_id), plan.tokens[:, :3]], axis=1)
+    full = stage.model.apply({"params": state.params}, inputs, text[:B], mask[:B], image)
+    np.testing.assert_allclose(np.asarray(plan.logits), np.asarray(full), rtol=1e-4, atol=1e-4)
+    told = generate(stage.model, state.params, text[:B], image, jax.random.key(0), text_mask=mask[:B],
+                    num_tokens=4, return_logits=True, allow_end=False, goal=np.full((B, 2), 3.0))  # fmt: skip
+    assert not np.allclose(np.asarray(told.logits[:, 0]), np.asarray(plan.logits[:, 0]), atol=1e-4)
+    drop = jnp.ones((B,), bool)
+    a = stage.model.apply({"params": state.params}, inputs, text[:B], mask[:B], image, drop_text=drop,
+                          drop_image=drop)  # fmt: skip
+    b = stage.model.apply({"params": state.params}, inputs, text[:B], mask[:B], image, drop_text=drop,
+                          drop_image=drop, goal=np.full((B, 2), 3.0), goal_mask=np.ones(B, bool))  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_goal_input_teacher_rows_feed_the_true_goal():
+    """In training, rows with a target feed the true goal with probability goal_teacher_prob: with 1 the
+    loss depends on the batch's goals, with 0 it does not (the head's prediction is fed)."""
+    for p, depends in ((1.0, True), (0.0, False)):
+        cfg = tiny(goal_weight=1.0, goal_head="view", goal_input=True, image_patches=9, goal_teacher_prob=p,
+                   cond_drop_prob=0.0)  # fmt: skip
+        stage = PlannerStage(cfg)
+        batch = _ground_batch(cfg, n=8)
+        state = stage.init_state(jax.random.key(0), batch)
+        other = {**batch, "goal": batch["goal"] + 2.0}
+        m1 = stage.eval_step(state.params, batch)  # eval: never teacher goals
+        m2 = stage.eval_step(state.params, other)
+        assert float(m1["token_loss"]) == pytest.approx(float(m2["token_loss"]), rel=1e-6)
+        _, t1 = stage.train_step(state, batch, jax.random.key(3))
+        _, t2 = stage.train_step(state, other, jax.random.key(3))
+        assert (abs(float(t1["token_loss"]) - float(t2["token_loss"])) > 1e-6) == depends
+
+
+def test_view_goal_head_config_errors():
+    with pytest.raises(ValueError, match="square patch grid"):
+        tiny(goal_weight=1.0, goal_head="view", image_patches=5)
+    with pytest.raises(ValueError, match="goal_input needs"):
+        tiny(goal_input=True, image_patches=9)
+    with pytest.raises(ValueError, match="goal_head must be one of"):
+        tiny(goal_head="oracle")
+    cfg = tiny(image_patches=9)
+    batch = random_planner_batch(cfg, 2)
+    state = PlannerStage(cfg).init_state(jax.random.key(0), batch)
+    with pytest.raises(ValueError, match="goal_input planners only"):
+        generate(MotionPlanner(cfg), state.params, batch["text_tokens"], batch["image"], jax.random.key(0),
+                 text_mask=batch["text_mask"], goal=np.zeros((2, 2)))  # fmt: skip

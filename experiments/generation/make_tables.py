@@ -5,7 +5,10 @@
 Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
 ``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]), ``curve-*.json`` (curves.py) and
 ``teacher-forced-*.json`` (teacher_forced.py), ``sweep-*.json`` (evaluations at other guidance scales)
-and ``recipe-cpu[-goal|-goal4]-<gt|random>.json`` (``scemos demo --size cpu --goal-weight 0|1|4``), and
+``recipe-cpu[-goal|-goal4]-<gt|random>.json`` (``scemos demo --size cpu --goal-weight 0|1|4``) and
+``recipe-cpu-ground[-oracle-goal]-<gt|random>.json`` (the CPU recipe's planner with the view goal head, grounding
+examples and the goal fed to the decoder; ``--oracle-goal``: told the true goal), ``recipe-cpu-oracle-tokens-gt.json``
+(``--oracle-tokens`` on the recipe's world), ``grounding-probe.json`` (grounding_probe.py), and
 rewrites the block between ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of
 experiments/generation/README.md. ``--check`` exits 1
 when the README's block is not what the results give.
@@ -26,8 +29,16 @@ from experiments.generation.pipeline import ROWS as PIPELINE_ROWS  # noqa: E402
 ROWS = (*PIPELINE_ROWS, "oracle")  # the pipeline's rows, then its true-token ceiling
 START, END = "<!-- tables:start -->", "<!-- tables:end -->"
 # the CPU recipe's evaluations: (row label, file stem of <stem>-<gt|random>.json)
-RECIPES = (("recipe (goal weight 0)", "recipe-cpu"), ("recipe + goal head (weight 1)", "recipe-cpu-goal"),
-           ("recipe + goal head (weight 4)", "recipe-cpu-goal4"))
+RECIPES = (
+    ("recipe (goal weight 0)", "recipe-cpu"),
+    ("recipe + goal head (weight 1)", "recipe-cpu-goal"),
+    ("recipe + goal head (weight 4)", "recipe-cpu-goal4"),
+    ("recipe + view goal head, grounding examples, goal fed", "recipe-cpu-ground"),
+    ("the same, told the true goal (diagnostic)", "recipe-cpu-ground-oracle-goal"),
+    ("the same, always the true goal in training (goal_teacher_prob 1)", "recipe-cpu-ground-t1"),
+    ("that one told the true goal (diagnostic)", "recipe-cpu-ground-t1-oracle-goal"),
+    ("decoding the true tokens (the tokenizer's ceiling)", "recipe-cpu-oracle-tokens"),
+)
 
 
 def _load(path: Path):
@@ -88,19 +99,45 @@ def tables(results: Path) -> str:
         out.append("")
     recipes = [(label, [(h, _load(results / f"{stem}-{h}.json")) for h in ("gt", "random")])
                for label, stem in RECIPES]  # fmt: skip
-    recipes = [(label, recs) for label, recs in recipes if all(r for _, r in recs)]
+    recipes = [(label, recs) for label, recs in recipes if any(r for _, r in recs)]
     if recipes:
-        r0 = recipes[0][1][0][1]
-        steps = ", ".join(f"{label}: planner step {recs[0][1]['planner_step']}" for label, recs in recipes)
+        r0 = next(r for _, recs in recipes for _, r in recs if r)
+        steps = ", ".join(f"{label}: planner step {next(r for _, r in recs if r)['planner_step']}"
+                          for label, recs in recipes)  # fmt: skip
         out.append(f"**The CPU recipe** (`scemos demo --size cpu [--goal-weight W]`: its own 24-room world, DINOv2 "
                    f"ViT-S/14 features of the ego view; {steps}; {r0['num_samples']} test annotations, "
                    f"{r0['metrics']['goal_samples']} of which must move to their goal):")  # fmt: skip
         out.append("")
         out.append(markdown_header())
         for i, h in enumerate(("gt", "random")):
-            out.append(markdown_row("ground truth", h, recipes[0][1][i][1]["ground_truth"]))
+            out.append(markdown_row("ground truth", h, r0["ground_truth"]))
             for label, recs in recipes:
-                out.append(markdown_row(label, h, recs[i][1]["metrics"]))
+                if recs[i][1]:
+                    out.append(markdown_row(label, h, recs[i][1]["metrics"]))
+        out.append("")
+        head = [(label, h, r) for label, recs in recipes for h, r in recs
+                if r and r["metrics"].get("goal_head_error_m") is not None and not r.get("oracle_goal")
+                and not r.get("oracle_tokens")]  # fmt: skip
+        if head:
+            out.append("**The view goal head at generation** (m; where it puts the target at the first segment's "
+                       "start against the target's footprint centre, test annotations with a target):")  # fmt: skip
+            out.append("")
+            out.append("| row | starts | goal head error (m) |")
+            out.append("|---|---|---|")
+            out += [f"| {label} | {h} | {r['metrics']['goal_head_error_m']:.2f} |" for label, h, r in head]
+            out.append("")
+    probe = _load(results / "grounding-probe.json")
+    if probe:
+        out.append(f"**The view goal head alone** (`grounding_probe.py`, {probe['steps']} steps; error in m of the "
+                   "predicted target against its footprint centre, and the fraction within 0.5 m, in rooms the head "
+                   "never saw):")  # fmt: skip
+        out.append("")
+        names = [k for k in probe["runs"][0] if isinstance(probe["runs"][0][k], dict)]
+        out.append("| grounding rooms trained on | examples | " + " | ".join(names) + " |")
+        out.append("|---|---|" + "---|" * len(names))
+        for r in probe["runs"]:
+            cells = [f"{r[k]['error_m']:.2f} ({r[k]['within_0.5m']:.2f})" for k in names]
+            out.append(f"| {r['grounding_rooms']} | {r['grounding_examples']} | " + " | ".join(cells) + " |")
         out.append("")
     tf = [_load(p) for p in sorted(results.glob("teacher-forced-*.json"))]
     if tf:

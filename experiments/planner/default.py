@@ -65,4 +65,6 @@ def get_config(arg=None):
     c.optim = ConfigDict(optim)
     c.train.update(size["train"])
     c.data.path = ""  # "": the tokenizer's dataset
+    # a `scemos data grounding` file: extra (ego view, text, target) examples for model.goal_head="view"
+    c.data.grounding = ""
     return c

@@ -135,6 +135,14 @@ class PlannerLoader(WindowLoader):
         window       [B]            int32    row of window_index(ds, split, length, stride) (= of ``tokens``)
         mask         [B]            bool     False for padding rows (only in a last, partial batch)
 
+    With ``grounding`` (a :class:`~scemos_jax.synth.grounding.GroundingSet` and its texts' features
+    ``grounding_text``, a TextFeatures of the planner's text encoder), every batch also holds B grounding
+    examples, drawn from ``(seed, epoch, step)`` (so a resumed run draws the same), for the goal head::
+
+        ground_text_tokens [B, S', Ct] / ground_text_mask [B, S'] (or ground_text_pooled [B, Ct])
+        ground_image       [B, P, Ci + 4]  the example's ego view, pose channels (0, 1, 0, 0)
+        ground_goal        [B, 2]          the named object's body-frame (x, z), metres
+
     ``self.windows`` are the kept (text) windows [W', 3] and ``self.rows`` [W'] their rows in the full index.
     """
 
@@ -154,6 +162,8 @@ class PlannerLoader(WindowLoader):
         shuffle: bool = True,
         drop_remainder: bool = True,
         repeat: bool = True,
+        grounding=None,
+        grounding_text=None,
     ):
         if text_input not in ("tokens", "pooled"):
             raise ValueError(f"PlannerLoader: text_input must be 'tokens' or 'pooled', got {text_input!r}")
@@ -186,6 +196,17 @@ class PlannerLoader(WindowLoader):
         self.starts = window_starts(ds, self.windows)
         self.view_rows, self.pose = window_views(ds, views, self.windows, self.starts)
         self.goals, self.has_goal = window_goals(ds, self.windows, self.starts, length)
+        self.grounding, self.grounding_text = grounding, grounding_text
+        if grounding is not None:
+            if grounding.encoder != views.key.get("encoder") or grounding.render != views.key.get("render"):
+                raise DatasetError(
+                    f"{grounding.path}: its views were encoded with {grounding.encoder!r} rendered as "
+                    f"{grounding.render!r}, the planner's view cache with {views.key.get('encoder')!r} as "
+                    f"{views.key.get('render')!r}; build it with the planner's image encoder and render settings"
+                )
+            if grounding_text is None or len(grounding_text.pooled) != len(grounding.texts):
+                raise ValueError(f"{grounding.path}: grounding_text must hold the features of its "
+                                 f"{len(grounding.texts)} texts")  # fmt: skip
 
     def batch(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """The batch of kept windows ``idx`` (indices into ``self.windows``), padded to this process's batch
@@ -213,4 +234,22 @@ class PlannerLoader(WindowLoader):
             window=self.rows[idx_full].astype(np.int32),
             mask=np.arange(self.local_batch) < valid,
         )
+        if self.grounding is not None:
+            out.update(self._grounding_rows())
+        return out
+
+    def _grounding_rows(self) -> dict[str, np.ndarray]:
+        """This process's rows of the position's B grounding examples (class docstring)."""
+        g, t = self.grounding, self.grounding_text
+        rows = self._local(
+            np.random.default_rng([self.seed, 7, self.epoch, self.step]).integers(0, len(g), self.batch_size)
+        )
+        tid = g.text[rows]
+        pose = np.broadcast_to(np.asarray([0.0, 1.0, 0.0, 0.0], np.float32), (len(rows), POSE_CHANNELS))
+        out = {"ground_image": image_input(g.features[g.view[rows]], pose), "ground_goal": g.goal[rows]}
+        if self.text_input == "tokens":
+            out["ground_text_tokens"] = np.asarray(t.tokens[tid], np.float32)
+            out["ground_text_mask"] = np.asarray(t.mask[tid], bool)
+        else:
+            out["ground_text_pooled"] = np.asarray(t.pooled[tid], np.float32)
         return out

@@ -39,7 +39,11 @@ Scores (``metrics`` of the JSON; the same for the ground truth itself under ``gr
 ``oracle=True`` (``--oracle-tokens``) replaces the planner's tokens by the tokenizer's codes of the ground-truth
 windows at the same places (the first at the annotation's start, each next one where the previous one's
 overlap begins): the ceiling of the tokenizer, causal decoding and refiner on these scores, which tells a
-planner's failures from theirs.
+planner's failures from theirs. ``oracle_goal=True`` (``--oracle-goal``, planners with ``model.goal_input``)
+feeds the token decoder the true target's centre instead of the goal head's: how well it walks to a goal it is
+told, apart from how well it finds one. ``goal_head_error_m``: for planners with a view goal head, the mean
+distance (m) between where the head puts the target at the first segment's start and the target's footprint
+centre, over the annotations with a target (the grounding in the room, from the start the protocol gives).
 
 The evaluator must have been trained on the run's dataset (checked by dataset digest). Deterministic for a seed:
 sample choice, random headings, the generation seeds (``seed + k``) and the metrics' pools. Writes the JSON
@@ -162,6 +166,11 @@ class _SceneInfo:
         return gm.scene_violation_frames(pelvis_xz, np.asarray(self.meta.floor_min), np.asarray(self.meta.floor_max),
                                          self.lo, self.hi, exempt)  # fmt: skip
 
+    def centre(self, target: str) -> np.ndarray:
+        """The ground-plane centre (x, z) of an object's footprint (what the goal head is trained to find)."""
+        k = self.names.index(target)
+        return (self.lo[k] + self.hi[k]) / 2
+
     def goal_distance(self, target: str | None, xz: np.ndarray, gt_end_xz: np.ndarray) -> float:
         if target is None:
             return float(np.linalg.norm(np.asarray(xz) - gt_end_xz))
@@ -245,7 +254,7 @@ def _embedding_scores(ev, motion_emb, text_emb, text_ids, reference_emb, seed: i
 def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = "test", samples: int | None = None,
                         seed: int = 0, heading: str = "gt", refine: bool | str = "horizontal", guidance: float = 2.0,
                         name: str | None = None, progress: bool = True, generator=None,
-                        oracle: bool = False) -> dict:  # fmt: skip
+                        oracle: bool = False, oracle_goal: bool = False) -> dict:  # fmt: skip
     """Generates for the split's annotations with the run in ``run`` and scores it (module docstring)."""
     from scemos_jax.generation import Generator
     from scemos_jax.training.evaluator_run import load_evaluator
@@ -258,13 +267,18 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
     todo = sample_annotations(ds, split, samples, seed, heading, ev.max_frames)
     scenes = {s: _SceneInfo(ds, s, gen.raster_cell) for s in sorted({x.scene for x in todo})}
     encode = jax.jit(lambda st, f: gen.tok_stage.encode_tokens(st, {"features": f}, None)) if oracle else None
-    gen_pos, feats, frames, seams = [], [], [], []
+    if oracle_goal and not gen.plan_stage.cfg.goal_input:
+        raise ValueError(f"{run}: --oracle-goal needs a planner that takes a goal (model.goal_input)")
+    gen_pos, feats, frames, seams, head_err = [], [], [], [], []
     timings = {}
     for k, s in enumerate(tqdm(todo, desc=f"generate {split} ({heading} headings)", disable=not progress)):
         toks = _oracle_tokens(encode, gen, ds, s) if oracle else None
+        target = None if s.target is None else scenes[s.scene].centre(s.target)
         result, _ = gen.generate(scenes[s.scene].scene, ds.texts[s.text], start=s.pose, segments=s.segments,
                                  seed=seed + k, guidance=guidance, refine=refine, allow_inside=True,
-                                 tokens=toks)  # fmt: skip
+                                 tokens=toks, goal_at=target if oracle_goal else None)  # fmt: skip
+        if target is not None and result.goals is not None and np.isfinite(result.goals[0]).all():
+            head_err.append(float(np.linalg.norm(result.goals[0] - target)))
         gen_pos.append(np.asarray(result.positions, np.float64))
         seams.append(result.segment_frames[1:])
         p, r, c, m = pad_motion(result.positions, result.rotations, result.contacts, ev.max_frames)
@@ -289,6 +303,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "heading": heading,
         "refine": "all" if refine is True else refine,
         "oracle_tokens": bool(oracle),
+        "oracle_goal": bool(oracle_goal),
         "guidance": guidance,
         "seed": seed,
         "num_samples": len(todo),
@@ -296,7 +311,8 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "planner_step": int(gen.plan_state.step),
         "metrics": _embedding_scores(ev, gen_emb, text_emb, text_ids, gt_emb, seed)
         | _motion_scores(gen_pos, todo, scenes, ds)
-        | seam_scores(gen_pos, seams),
+        | seam_scores(gen_pos, seams)
+        | {"goal_head_error_m": float(np.mean(head_err)) if head_err else None},
         "ground_truth": _embedding_scores(ev, gt_emb, text_emb, text_ids, None, seed)
         | _motion_scores(gt_pos, todo, scenes, ds),
         "generation_seconds": {k: round(v, 2) for k, v in timings.items()},
@@ -332,11 +348,11 @@ def markdown_rows(record: dict, ground_truth: bool = True) -> str:
 
 
 def eval_generation_main(run, evaluator, out, *, split="test", samples=None, seed=0, heading="gt", refine="horizontal",
-                         guidance=2.0, name=None, progress=True, oracle=False) -> int:  # fmt: skip
+                         guidance=2.0, name=None, progress=True, oracle=False, oracle_goal=False) -> int:  # fmt: skip
     """What ``scemos eval generation`` runs: writes ``out`` (JSON) and ``out`` with ``.md`` (the table rows)."""
     record = evaluate_generation(run, evaluator, split=split, samples=samples, seed=seed, heading=heading,
                                  refine=refine, guidance=guidance, name=name, progress=progress,
-                                 oracle=oracle)  # fmt: skip
+                                 oracle=oracle, oracle_goal=oracle_goal)  # fmt: skip
     out = Path(out)
     fileio.write_json(out, record)
     table = markdown_header() + "\n" + markdown_rows(record) + "\n"

@@ -30,11 +30,19 @@ Decoding (:func:`generate`) is one jitted function: a prefill pass computes the 
 (batch, text length, number of tokens), so it compiles once per shape, never per token or per prompt.
 
 Pre-LN blocks: ``x + Attn(LN(x))``, ``x + MLP(LN(x))``, a final LN and a linear head to ``V`` logits.
+
+Beyond the paper (off by default): an auxiliary goal head says where the text's target lies in the body frame
+(``goal_weight``), either from the start token's output (``goal_head="token"``) or by a text-query / patch-key
+soft-argmax over the ego view's patches (``"view"``, :class:`GoalGrounding`), which can also be trained on
+grounding examples of rooms without motion (scemos_jax/synth/grounding.py). With ``goal_input`` its goal
+(gradient stopped) is one more prefix slot of the decoder, so the tokens are planned towards it; it is computed
+from the text and the view only, and the null condition of classifier-free guidance drops it with them.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -50,6 +58,10 @@ TEXT_INPUTS = ("tokens", "pooled")
 UNCOND_MODES = ("all", "text", "image")
 _NEG = -1e9  # masked attention score; exp() underflows to exactly 0 in float32
 GOAL_SCALE_M = 4.0  # the goal head predicts the target's body-frame (x, z) in units of this many metres
+GOAL_HEADS = ("token", "view")
+POSE_CHANNELS = 4  # the last channels of every image patch: the start pose in the view (data/planner_data.py)
+# half the width (m) of the ego view on the floor: EGO_HEIGHT * tan(EGO_FOV / 2) of scemos_jax/scene/bev.py
+EGO_HALF_WIDTH_M = 6.0 * float(np.tan(np.radians(40.0)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +89,16 @@ class PlannerConfig:
     # token's output predicts where the annotation's target object lies in the body frame at the window start
     # (training supervision only: the planner's inputs stay the text and the view; see GOAL_SCALE_M)
     goal_weight: float = 0.0
+    # where the goal comes from: "token" -- a linear head on the start token's output; "view" -- the grounding
+    # head (:class:`GoalGrounding`): the text asks every patch of the ego view whether it holds the target,
+    # and the goal is the attention-weighted mean of the patches' floor positions (learned, initialised to the
+    # ego camera's geometry), turned into the body frame with the pose channels
+    goal_head: str = "token"
+    # feed the view head's goal (gradient stopped) to the token decoder as one more prefix slot (or added to
+    # every token in "concat" mode); in training, rows with a target take the true goal instead with
+    # probability goal_teacher_prob. The goal is a function of the text and the view only, as for a user.
+    goal_input: bool = False
+    goal_teacher_prob: float = 0.5
     # computation dtype of the dense layers ("bfloat16" on accelerators); parameters, the residual stream, the
     # softmax and the logits stay float32
     dtype: str = "float32"
@@ -96,6 +118,20 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
         if self.goal_weight < 0:
             raise ValueError(f"PlannerConfig.goal_weight must be >= 0, got {self.goal_weight}")
+        if self.goal_head not in GOAL_HEADS:
+            raise ValueError(f"PlannerConfig.goal_head must be one of {GOAL_HEADS}, got {self.goal_head!r}")
+        if self.goal_head == "view":
+            g = math.isqrt(self.image_patches)
+            if g * g != self.image_patches or self.image_dim <= POSE_CHANNELS:
+                raise ValueError(
+                    f"PlannerConfig.goal_head='view' needs a square patch grid with pose channels, got "
+                    f"image_patches={self.image_patches}, image_dim={self.image_dim}"
+                )
+        if self.goal_input and (self.goal_head != "view" or self.goal_weight <= 0):
+            raise ValueError("PlannerConfig.goal_input needs goal_head='view' and goal_weight > 0 (the goal it feeds "
+                             "is the view head's, trained by the goal loss)")  # fmt: skip
+        if not 0.0 <= self.goal_teacher_prob <= 1.0:
+            raise ValueError(f"PlannerConfig.goal_teacher_prob must be in [0, 1], got {self.goal_teacher_prob}")
         for name in ("num_layers", "num_heads", "width", "mlp_ratio", "codebook_size", "max_tokens", "text_dim",
                      "image_dim", "image_patches", "max_text_tokens"):  # fmt: skip
             if getattr(self, name) < 1:
@@ -219,6 +255,63 @@ class Block(nn.Module):
         return x + self.drop(h, deterministic=deterministic).astype(jnp.float32), kv
 
 
+# ----------------------------------------------------------------------------------------------- goal head
+
+
+def ego_patch_floor_xz(grid: int, half_width: float = EGO_HALF_WIDTH_M) -> np.ndarray:
+    """[grid * grid, 2] float32: the floor point (x, z; metres, the view's frame: +z the image's up, +x its left)
+    under the centre of each patch of a row-major ``grid x grid`` patch grid of the ego view."""
+    u = ((np.arange(grid) + 0.5) / grid * 2.0 - 1.0) * half_width  # image left -> right, top -> bottom
+    rows, cols = np.meshgrid(u, u, indexing="ij")
+    return np.stack([-cols, -rows], axis=-1).reshape(-1, 2).astype(np.float32)
+
+
+def view_to_body(xz, pose):
+    """Points [B, 2] of the view's frame to the body frame of the start pose, from the pose channels [B, 4]
+    ``sin(h - yaw), cos(h - yaw), dx, dz`` (data/planner_data.py): ``rotate_y(p - d, -(h - yaw))``."""
+    sn, cs = pose[:, 0], pose[:, 1]
+    x, z = xz[:, 0] - pose[:, 2], xz[:, 1] - pose[:, 3]
+    return jnp.stack([cs * x - sn * z, sn * x + cs * z], axis=-1)
+
+
+class GoalGrounding(nn.Module):
+    """Where the text's target lies, from the text and the ego view alone (``PlannerConfig.goal_head="view"``).
+
+    A query from the text (masked mean of its token states, or the pooled vector) scores every patch's key
+    (its feature without the pose channels); the softmax over patches weights the patches' floor positions
+    (a learned [P, 2] table initialised to :func:`ego_patch_floor_xz`), and the pose channels turn the point
+    from the view's frame into the body frame. Returns (goal [B, 2] in units of GOAL_SCALE_M, attention [B, P]).
+    The bottleneck (a dot product per patch, positions shared by all rooms) is what lets it work in rooms it
+    never saw: it must recognise the named object in a patch, not remember where a room keeps it."""
+
+    cfg: PlannerConfig
+    width: int = 128
+    key_dim: int = 64
+
+    @nn.compact
+    def __call__(self, text, text_mask, image):
+        c = self.cfg
+        text = text.astype(jnp.float32)
+        if text.ndim == 3:
+            w = text_mask.astype(jnp.float32)[..., None]
+            text = jnp.sum(text * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
+        image = image.astype(jnp.float32)
+        feats, pose = image[..., :-POSE_CHANNELS], image[:, 0, -POSE_CHANNELS:]
+        q = nn.Dense(self.key_dim, name="q2")(nn.gelu(nn.Dense(self.width, name="q1")(LayerNorm(name="q_ln")(text))))
+        k = nn.Dense(self.key_dim, name="k2")(nn.gelu(nn.Dense(self.width, name="k1")(LayerNorm(name="k_ln")(feats))))
+        att = jax.nn.softmax(jnp.einsum("bd,bpd->bp", q, k) / np.sqrt(self.key_dim), axis=-1)
+        grid = math.isqrt(c.image_patches)
+        table = self.param("patch_xz", lambda _: jnp.asarray(ego_patch_floor_xz(grid)))
+        return view_to_body(att @ table, pose) / GOAL_SCALE_M, att
+
+
+def goal_features(goal):
+    """Fourier features [B, 14] of goals [B, 2] (units of GOAL_SCALE_M)."""
+    f = jnp.asarray([1.0, 2.0, 4.0]) * np.pi
+    a = goal[..., None] * f[None, None]  # [B, 2, 3]
+    return jnp.concatenate([goal, jnp.sin(a).reshape(-1, 6), jnp.cos(a).reshape(-1, 6)], axis=-1)
+
+
 # ------------------------------------------------------------------------------------------------------ model
 
 
@@ -260,22 +353,41 @@ class MotionPlanner(nn.Module):
         ]
         self.ln_f = LayerNorm(dtype=dt, name="ln_f")
         self.head = nn.Dense(c.vocab_size, dtype=dt, name="head")
-        if c.goal_weight > 0:
+        if c.goal_weight > 0 and c.goal_head == "token":
             self.goal_head = nn.Dense(2, name="goal_head")
+        if c.goal_head == "view" and c.goal_weight > 0:
+            self.grounding = GoalGrounding(c, name="grounding")
+        if c.goal_input:
+            self.goal_proj = nn.Dense(c.width, name="goal_proj")
+            self.null_goal = self.param("null_goal", init, (c.width,))
+            self.goal_slot = self.param("goal_slot", init, (c.width,))  # position + type of the goal's prefix slot
         self.drop = nn.Dropout(c.dropout)
 
     # -- conditioning
 
-    def condition(self, text, text_mask, image, drop_text=None, drop_image=None) -> Conditioning:
+    def predict_goal(self, text, text_mask, image):
+        """The goal head of a ``goal_head="view"`` planner: (goal [B, 2] body-frame metres, attention [B, P])."""
+        goal, att = self.grounding(text, text_mask, image)
+        return goal * GOAL_SCALE_M, att
+
+    def condition(self, text, text_mask, image, drop_text=None, drop_image=None, goal=None) -> Conditioning:
         """Projects the conditioning; rows with ``drop_text`` / ``drop_image`` (bool [B]) get the null embeddings.
 
         text: [B, S, text_dim] with text_mask [B, S] bool (text_input="tokens") or [B, text_dim] (pooled);
-        image: [B, P, image_dim] patch features.
+        image: [B, P, image_dim] patch features; goal (``goal_input`` only): [B, 2] the goal fed to the decoder,
+        in units of GOAL_SCALE_M (None: the view head's prediction). A row that drops its text or its image
+        drops the goal too (it is derived from both).
         """
         c = self.cfg
         b = image.shape[0]
         drop_text = jnp.zeros((b,), bool) if drop_text is None else drop_text
         drop_image = jnp.zeros((b,), bool) if drop_image is None else drop_image
+        goal_vec = None
+        if c.goal_input:
+            if goal is None:
+                goal = self.grounding(text, text_mask, image)[0]
+            goal_vec = self.goal_proj(goal_features(jax.lax.stop_gradient(goal)))
+            goal_vec = jnp.where((drop_text | drop_image)[:, None], self.null_goal[None], goal_vec)  # [B, W]
         img = self.image_proj(image.astype(jnp.float32))  # [B, P, W]
         txt = self.text_proj(text.astype(jnp.float32))  # [B, S, W] or [B, W]
         if c.text_input == "pooled":
@@ -288,7 +400,8 @@ class MotionPlanner(nn.Module):
             pooled = jnp.sum(txt * wt, axis=1) / jnp.maximum(jnp.sum(wt, axis=1), 1.0)  # masked mean, [B, W]
             t_vec = jnp.where(drop_text[:, None], self.null_text[None], pooled)
             i_vec = jnp.where(drop_image[:, None], self.null_image[None], jnp.mean(img, axis=1))
-            return Conditioning(jnp.zeros((b, 0, c.width)), jnp.zeros((b, 0), bool), t_vec + i_vec)
+            add = t_vec + i_vec + (0.0 if goal_vec is None else goal_vec)
+            return Conditioning(jnp.zeros((b, 0, c.width)), jnp.zeros((b, 0), bool), add)
         s = txt.shape[1]
         first = (jnp.arange(s) == 0)[None]  # [1, S]
         txt = jnp.where(drop_text[:, None, None], jnp.broadcast_to(self.null_text, txt.shape), txt)
@@ -296,8 +409,12 @@ class MotionPlanner(nn.Module):
         img = jnp.where(drop_image[:, None, None], jnp.broadcast_to(self.null_image, img.shape), img)
         txt = txt + (self.text_pos[:s] + self.type_embed[0][None])[None]
         img = img + (self.image_pos + self.type_embed[1][None])[None]
-        prefix = jnp.concatenate([txt, img], axis=1)
-        mask = jnp.concatenate([text_mask, jnp.ones(img.shape[:2], bool)], axis=1)
+        parts, masks = [txt, img], [text_mask, jnp.ones(img.shape[:2], bool)]
+        if goal_vec is not None:
+            parts.append((goal_vec + self.goal_slot[None])[:, None])
+            masks.append(jnp.ones((b, 1), bool))
+        prefix = jnp.concatenate(parts, axis=1)
+        mask = jnp.concatenate(masks, axis=1)
         return Conditioning(prefix, mask, jnp.zeros((b, c.width)))
 
     def _embed_tokens(self, tokens, positions, cond: Conditioning):
@@ -313,7 +430,7 @@ class MotionPlanner(nn.Module):
     # -- training / full forward
 
     def __call__(self, tokens_in, text, text_mask, image, *, train: bool = False, drop_text=None, drop_image=None,
-                 cond_key=None, return_goal: bool = False):  # fmt: skip
+                 cond_key=None, return_goal: bool = False, goal=None, goal_mask=None):  # fmt: skip
         """Teacher-forced next-token logits.
 
         Args:
@@ -324,6 +441,8 @@ class MotionPlanner(nn.Module):
           cond_key: when given (and no explicit masks), CFG drop masks are drawn from it with the config's
             probabilities (:func:`sample_drop_masks`).
           return_goal: also return the goal head's prediction (needs ``goal_weight > 0``).
+          goal, goal_mask: (``goal_input``) [B, 2] metres and [B] bool: rows where ``goal_mask`` is True feed
+            ``goal`` to the decoder instead of the head's prediction (teacher goals in training).
         Returns:
           logits [B, T, V] float32; position t predicts token t+1 of the input (the code after it, or END).
           With ``return_goal``, ``(logits, goal)``: goal [B, 2], the target's body-frame (x, z) / GOAL_SCALE_M
@@ -335,7 +454,11 @@ class MotionPlanner(nn.Module):
             raise ValueError(f"MotionPlanner: {t} input tokens, more than max_tokens + 1 = {c.num_positions}")
         if cond_key is not None and drop_text is None and drop_image is None:
             drop_text, drop_image = sample_drop_masks(c, cond_key, b)
-        cond = self.condition(text, text_mask, image, drop_text, drop_image)
+        pred = self.grounding(text, text_mask, image)[0] if c.goal_head == "view" and c.goal_weight > 0 else None
+        fed = pred
+        if c.goal_input and goal is not None:
+            fed = jnp.where(jnp.asarray(goal_mask, bool)[:, None], jnp.asarray(goal, jnp.float32) / GOAL_SCALE_M, pred)
+        cond = self.condition(text, text_mask, image, drop_text, drop_image, goal=fed if c.goal_input else None)
         x = self._embed_tokens(tokens_in, jnp.arange(t), cond)
         x = jnp.concatenate([cond.prefix, x], axis=1)  # [B, Lp + T, W]
         x = self.drop(x, deterministic=not train)
@@ -352,6 +475,8 @@ class MotionPlanner(nn.Module):
             return logits
         if c.goal_weight <= 0:
             raise ValueError("MotionPlanner: return_goal needs PlannerConfig.goal_weight > 0 (no goal head)")
+        if c.goal_head == "view":
+            return logits, pred
         return logits, self.goal_head(self.ln_f(x[:, lp]).astype(jnp.float32))
 
     # -- KV-cached decoding
@@ -435,7 +560,7 @@ class Plan(NamedTuple):
 def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, num_tokens: int | None = None,
              guidance_scale: float | None = None, temperature: float = 1.0, top_k: int | None = None,
              greedy: bool = True, allow_end: bool = True, uncond: str = "all",
-             return_logits: bool = False, prefix_tokens=None) -> Plan:  # fmt: skip
+             return_logits: bool = False, prefix_tokens=None, goal=None) -> Plan:  # fmt: skip
     """Samples motion tokens autoregressively with a KV cache (one compiled program per shape).
 
     Args:
@@ -453,6 +578,8 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
       return_logits: also return the guided logits.
       prefix_tokens: [B, m] int codes (m < num_tokens) that the first m tokens are forced to, the rest sampled
         after them (continuing a motion from its last tokens); m is traced, so it does not recompile.
+      goal: (``goal_input`` planners) [B, 2] body-frame metres fed to the decoder instead of the view head's
+        prediction -- a diagnostic (the true target: how well the decoder walks to a goal it is told).
     """
     cfg = model.cfg
     num_tokens = cfg.max_tokens if num_tokens is None else int(num_tokens)
@@ -477,9 +604,13 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
         if p.ndim != 2 or p.shape[0] != image.shape[0] or p.shape[1] >= num_tokens:
             raise ValueError(f"generate: prefix_tokens must be [B, m] with m < {num_tokens}, got {p.shape}")
         forced, n_forced = forced.at[:, : p.shape[1]].set(p), jnp.asarray(p.shape[1], jnp.int32)
+    if goal is not None:
+        if not cfg.goal_input:
+            raise ValueError("generate: goal is an input of goal_input planners only")
+        goal = jnp.asarray(goal, jnp.float32).reshape(image.shape[0], 2) / GOAL_SCALE_M
     return _planner_decode(
         model, variables, text, text_mask, image, key, scale, jnp.asarray(temperature, jnp.float32), forced,
-        n_forced, num_tokens=num_tokens, guided=guided, uncond=uncond, top_k=top_k, greedy=greedy,
+        n_forced, goal, num_tokens=num_tokens, guided=guided, uncond=uncond, top_k=top_k, greedy=greedy,
         allow_end=allow_end, return_logits=return_logits,
     )  # fmt: skip
 
@@ -488,20 +619,21 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
     jax.jit,
     static_argnames=("model", "num_tokens", "guided", "uncond", "top_k", "greedy", "allow_end", "return_logits"),
 )
-def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, forced, n_forced, *,
+def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, forced, n_forced, goal, *,
                     num_tokens, guided, uncond, top_k, greedy, allow_end, return_logits):  # fmt: skip
     cfg = model.cfg
     b = image.shape[0]
     if guided:  # rows [0, B): conditional, [B, 2B): unconditional
         stack = lambda a: jnp.concatenate([a, a], axis=0)  # noqa: E731
         text, text_mask, image = stack(text), stack(text_mask), stack(image)
+        goal = None if goal is None else stack(goal)
         off, on = jnp.zeros((b,), bool), jnp.ones((b,), bool)
         drop_text = jnp.concatenate([off, on if uncond in ("all", "text") else off])
         drop_image = jnp.concatenate([off, on if uncond in ("all", "image") else off])
     else:
         drop_text = drop_image = None
     tm = text_mask if cfg.text_input == "tokens" else None
-    cond = model.apply(variables, text, tm, image, drop_text, drop_image, method=MotionPlanner.condition)
+    cond = model.apply(variables, text, tm, image, drop_text, drop_image, goal, method=MotionPlanner.condition)
     prefix_kv = model.apply(variables, cond, method=MotionPlanner.prefill)
     rows = image.shape[0]
     head = cfg.width // cfg.num_heads

@@ -179,4 +179,3 @@ class Checkpointer:
 
     def __exit__(self, *exc) -> None:
         self.close()
-

@@ -65,7 +65,7 @@ from scemos_jax.training.state import Stage, TrainState
 
 CONFIG_FILE = "config.json"
 PATHS_FILE = "paths.json"  # the config's folder paths relative to the workdir: a moved run still finds them
-PATH_KEYS = ("data.path", "tokenizer_workdir")
+PATH_KEYS = ("data.path", "tokenizer_workdir", "data.grounding")
 CHECKPOINT_DIR = "checkpoints"
 LOG_DIR = "logs"
 # Config keys that may change when a run is resumed: they set how long it runs and how often it logs,

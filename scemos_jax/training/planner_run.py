@@ -262,6 +262,12 @@ def make_stage(config: ConfigDict, dataset, *, workdir: str | Path | None = None
             f"config: model.max_text_tokens ({cfg.max_text_tokens}) is below the text cache's "
             f"{text.tokens.shape[1]} tokens per text (encoder {text.encoder_id})"
         )
+    if cfg.goal_head == "view" and not views.ego:
+        raise ConfigError(
+            "config: model.goal_head='view' reads the target's place off the ego view (its patches' floor "
+            f"positions), but the view cache {views.key.get('render')} is a corner view; prepare the data with "
+            "`scemos data prepare --view ego` and set features.view=ego"
+        )
     stage = PlannerStage(cfg, optim_config(config))
     stage.encoder_ids = {
         "text": text.encoder_id,
@@ -314,11 +320,41 @@ def make_loader(
     tok_dir, _, step = _tokenizer_of(config, workdir)
     text, views = caches if caches is not None else planner_caches(config, dataset)
     tokens = split_tokens(tok_dir, dataset, config.data.split, config.data.stride, step=step, progress=progress)
+    grounding, grounding_text = grounding_examples(config, text)
     return PlannerLoader(
         dataset, config.data.split, config.train.batch_size, tokens=tokens, text=text, views=views,
         text_input=config.model.text_input, seed=config.train.seed, length=config.data.window,
-        stride=config.data.stride, shuffle=True, drop_remainder=True, repeat=True,
+        stride=config.data.stride, shuffle=True, drop_remainder=True, repeat=True, grounding=grounding,
+        grounding_text=grounding_text,
     )  # fmt: skip
+
+
+def grounding_examples(config: ConfigDict, text: TextCache):
+    """(GroundingSet, its texts' features) of ``data.grounding`` (a ``scemos data grounding`` file; relative
+    paths are taken from the working directory), or (None, None) when the config names none. The texts are
+    encoded with the default text encoder, which must be the one of the planner's text cache."""
+    path = (config.get("data") or {}).get("grounding", "")
+    if not path:
+        return None, None
+    from scemos_jax.features.encoders import make_text_encoder
+    from scemos_jax.synth.grounding import GroundingSet
+
+    if config.model.get("goal_head", "token") != "view" or not config.model.get("goal_weight", 0.0) > 0:
+        raise ConfigError("config: data.grounding trains the view goal head; set model.goal_head=view and "
+                          "model.goal_weight > 0")  # fmt: skip
+    if not Path(path).is_file():
+        raise ConfigError(f"config data.grounding: {path}: file not found")
+    try:
+        examples = GroundingSet(path)
+    except ValueError as e:
+        raise ConfigError(f"config data.grounding: {e}") from None
+    encoder = make_text_encoder(None)
+    if encoder.id != text.encoder_id:
+        raise ConfigError(
+            f"config data.grounding: its texts are encoded with the default text encoder {encoder.id!r}, but the "
+            f"planner's text cache is {text.encoder_id!r}"
+        )
+    return examples, encoder.encode(examples.texts)
 
 
 def train_planner_main(

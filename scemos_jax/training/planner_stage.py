@@ -14,14 +14,18 @@ Batches (dicts of arrays, batch axis first; :func:`planner_batch_spec` gives the
     goal         [B, 2]        float32  (only with model.goal_weight > 0) the target's body-frame (x, z) in
     goal_mask    [B]           bool     metres at the window start, and where there is one
                                         (scemos_jax.data.planner_data.window_goals)
+    ground_*                            (optional, goal_head="view") grounding examples (PlannerLoader with
+                                        ``grounding``): text, ego view and the named object's body-frame goal
 
 Other keys are ignored. The targets are the codes followed by END (:func:`~scemos_jax.models.planner.
 teacher_forcing`); the loss is the mean cross-entropy over the codes and END of valid rows, plus ``goal_weight``
-times the goal head's Huber loss (in units of GOAL_SCALE_M) over the rows with a goal.
+times the goal head's Huber loss (in units of GOAL_SCALE_M) over the rows with a goal, plus ``goal_weight``
+times the same loss on the grounding examples when the batch has them.
 The context is unused (pass None).
 
-RNG: ``key`` is the run's base key; the step folds in ``state.step`` and derives the named streams "dropout"
-and "cond" (classifier-free-guidance drop masks) from it, so a resumed run draws the same numbers.
+RNG: ``key`` is the run's base key; the step folds in ``state.step`` and derives the named streams "dropout",
+"cond" (classifier-free-guidance drop masks) and "goal" (which rows feed the true goal, ``model.goal_input``)
+from it, so a resumed run draws the same numbers.
 
 :class:`~scemos_jax.training.optim.OptimConfig` (``OptimConfig.cosine()``: AdamW, linear warm-up then cosine
 decay, global-norm clipping, weight decay on dense kernels only) is the optimiser of every stage.
@@ -47,7 +51,7 @@ from scemos_jax.models.planner import (
 from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.state import TrainState
 
-STREAMS = {"dropout": 1, "cond": 2}  # named RNG streams, folded into the per-step key
+STREAMS = {"dropout": 1, "cond": 2, "goal": 3}  # named RNG streams, folded into the per-step key
 
 
 def planner_batch_spec(cfg: PlannerConfig, batch_size: int, num_tokens: int | None = None,
@@ -122,8 +126,20 @@ class PlannerStage:
     def _with_goal(self) -> bool:
         return self.cfg.goal_weight > 0
 
-    def _loss(self, out, targets, weights, batch: dict):
-        """Token loss and metrics, plus the weighted goal loss when the model has a goal head."""
+    def _grounding_loss(self, params, batch: dict):
+        """The goal head's Huber loss and error (m) on the batch's grounding examples (``ground_*`` keys)."""
+        text = batch["ground_text_tokens"] if self.cfg.text_input == "tokens" else batch["ground_text_pooled"]
+        mask = batch.get("ground_text_mask")
+        goal, _ = self.model.apply({"params": params}, jnp.asarray(text, jnp.float32), mask,
+                                   jnp.asarray(batch["ground_image"], jnp.float32),
+                                   method=MotionPlanner.predict_goal)  # fmt: skip
+        goal, true = goal / GOAL_SCALE_M, jnp.asarray(batch["ground_goal"], jnp.float32) / GOAL_SCALE_M
+        loss = jnp.mean(jnp.sum(optax.huber_loss(goal, true, delta=0.25), axis=-1))
+        return loss, jnp.mean(jnp.linalg.norm(goal - true, axis=-1)) * GOAL_SCALE_M
+
+    def _loss(self, out, targets, weights, batch: dict, params=None):
+        """Token loss and metrics, plus the weighted goal loss when the model has a goal head (and that of the
+        grounding examples when the batch has them and ``params`` are given)."""
         if not self._with_goal:
             return planner_loss(out, targets, weights)
         logits, goal = out
@@ -137,7 +153,13 @@ class PlannerStage:
         goal_loss = jnp.sum(per * gm) / n
         err = jnp.sum(jnp.linalg.norm(goal - true, axis=-1) * gm) / n * GOAL_SCALE_M
         total = loss + self.cfg.goal_weight * goal_loss
-        return total, {**metrics, "token_loss": loss, "loss": total, "goal_loss": goal_loss, "goal_error_m": err}
+        extra = {}
+        if params is not None and "ground_goal" in batch and self.cfg.goal_head == "view":
+            g_loss, g_err = self._grounding_loss(params, batch)
+            total = total + self.cfg.goal_weight * g_loss
+            extra = {"ground_loss": g_loss, "ground_error_m": g_err}
+        return total, {**metrics, "token_loss": loss, "loss": total, "goal_loss": goal_loss, "goal_error_m": err,
+                       **extra}  # fmt: skip
 
     def init_state(self, key: jax.Array, batch: dict, context: Any = None) -> TrainState:
         """Fresh parameters and optimiser state; ``batch`` only fixes the shapes."""
@@ -153,13 +175,18 @@ class PlannerStage:
         key = jax.random.fold_in(key, state.step)
         dropout_key = jax.random.fold_in(key, STREAMS["dropout"])
         cond_key = jax.random.fold_in(key, STREAMS["cond"])
+        goal, teacher = None, None
+        if self.cfg.goal_input:  # rows with a target feed the true goal with probability goal_teacher_prob
+            u = jax.random.uniform(jax.random.fold_in(key, STREAMS["goal"]), (inputs.shape[0],))
+            goal = jnp.asarray(batch["goal"], jnp.float32)
+            teacher = jnp.asarray(batch["goal_mask"], bool) & (u < self.cfg.goal_teacher_prob)
 
         def loss_fn(params):
             out = self.model.apply(
                 {"params": params}, inputs, text, text_mask, image, train=True, cond_key=cond_key,
-                rngs={"dropout": dropout_key}, return_goal=self._with_goal,
+                rngs={"dropout": dropout_key}, return_goal=self._with_goal, goal=goal, goal_mask=teacher,
             )  # fmt: skip
-            return self._loss(out, targets, weights, batch)
+            return self._loss(out, targets, weights, batch, params)
 
         (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         # optax's Adam bias correction computes float ** int32, which strict dtype promotion (the tests'

@@ -1,0 +1,160 @@
+"""Grounding examples: (ego view, text, target) triples from rooms that need no motion.
+
+The planner's goal head (``PlannerConfig.goal_head="view"``) must find the object a text names in the ego view
+of rooms it never saw. Motion windows give it one example per window, from the few rooms a world has sequences
+in; a room and its views cost seconds, so this module draws many more rooms of the same generator
+(:func:`~scemos_jax.synth.rooms.generate_room`), stands a body at random free spots with random headings,
+renders the ego view there (exactly at the pose, as generation does, so the pose channels are
+``(0, 1, 0, 0)``), encodes it with the planner's image encoder, and names every piece of furniture with the
+world's own sentence templates (:func:`~scemos_jax.synth.texts.describe`). The target of a text is the centre
+of the named object's footprint in the body frame (+z ahead, +x to the left), as
+:func:`~scemos_jax.data.planner_data.window_goals` gives for motion windows.
+
+File (``write``/``load``; one ``.npz``, written atomically)::
+
+    features   [V, P, C]  float32  image features of each view (the planner's encoder)
+    view_room  [V]        int32    the room of each view (0 .. rooms - 1)
+    view       [N]        int32    view of each example
+    text       [N]        int32    index into ``texts``
+    goal       [N, 2]     float32  target's body-frame (x, z), metres
+    texts      [T]        str      the distinct sentences
+    encoder    str                 the image encoder id (checked against the planner's view cache)
+    render     str                 the render settings id (bev.bev_settings_id)
+    seed, rooms                    how it was drawn
+
+The text features are not stored: the planner run encodes ``texts`` with its own text encoder.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from scemos_jax.fileio import write_npz
+
+# actions by label: the phrase a text uses for each kind of furniture (as the world's activities do)
+_KINDS = {"chair": "sit", "sofa": "sit", "stool": "sit", "platform": "step_up", "stairs": "step_up"}
+ROOM_SEED_OFFSET = 1_000_003  # room seeds of this module never coincide with a world's (seed, i) rooms
+
+
+def _free_spots(meta, rng, n: int, margin: float = 0.35) -> np.ndarray:
+    """[n, 2] random floor points at least ``margin`` from the walls and outside every furniture footprint."""
+    lo, hi = np.asarray(meta.floor_min, np.float64) + margin, np.asarray(meta.floor_max, np.float64) - margin
+    boxes = [(np.asarray(o.box_min)[[0, 2]] - 0.15, np.asarray(o.box_max)[[0, 2]] + 0.15)
+             for o in meta.objects if o.label not in ("floor", "wall")]  # fmt: skip
+    out = []
+    for _ in range(200 * n):
+        p = rng.uniform(lo, hi)
+        if not any(((p > a) & (p < b)).all() for a, b in boxes):
+            out.append(p)
+            if len(out) == n:
+                break
+    return np.asarray(out, np.float64).reshape(-1, 2)
+
+
+def build(num_rooms: int, views_per_room: int, *, image_encoder, seed: int = 0, render_opts: dict | None = None,
+          progress: bool = True) -> dict:  # fmt: skip
+    """Draws the examples (module docstring) and returns the arrays of the file."""
+    from scemos_jax.rotations import rotate_y
+    from scemos_jax.scene import bev
+    from scemos_jax.scene.mesh import load_scene_mesh
+    from scemos_jax.synth.rooms import generate_room
+    from scemos_jax.synth.texts import describe
+
+    render_opts = {"view": "ego", **(render_opts or {})}
+    if render_opts["view"] != "ego":
+        raise ValueError("grounding examples are ego views (the goal head reads the target's place off them)")
+    feats, view_room, example_view, texts, goals, sentences = [], [], [], [], [], {}
+    n_views = 0
+    bar = tqdm(total=num_rooms * views_per_room, desc="grounding views", unit="view", disable=not progress)
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(num_rooms):
+            room = generate_room(int(np.random.SeedSequence([seed, ROOM_SEED_OFFSET, i]).generate_state(1)[0]),
+                                 f"ground_{i:05d}")  # fmt: skip
+            mesh_path, _ = room.save(tmp)
+            mesh, meta = load_scene_mesh(mesh_path), room.meta
+            rng = np.random.default_rng([seed, i])
+            furniture = [o for o in meta.objects if o.label not in ("floor", "wall")]
+            images = []
+            for xz in _free_spots(meta, rng, views_per_room):
+                h = float(rng.uniform(-np.pi, np.pi))
+                cam = bev.view_camera(mesh, meta, xz, h, **render_opts)
+                images.append(bev.render_bev(mesh, meta, xz, camera=cam, **render_opts))
+                for o in furniture:
+                    kind = _KINDS.get(o.label, "walk_to") if rng.random() < 0.5 else "walk_to"
+                    s = describe(kind, rng, label=o.label, color=o.color_name if rng.random() < 0.5 else None)
+                    c = (np.asarray(o.box_min, np.float64) + np.asarray(o.box_max, np.float64)) / 2
+                    body = rotate_y(np.array([c[0] - xz[0], 0.0, c[2] - xz[1]]), -h)
+                    example_view.append(n_views)
+                    texts.append(sentences.setdefault(s, len(sentences)))
+                    goals.append((body[0], body[2]))
+                view_room.append(i)
+                n_views += 1
+                bar.update(1)
+            if images:
+                feats.append(np.asarray(image_encoder.encode(np.stack(images)), np.float32))
+            Path(mesh_path).unlink()
+    bar.close()
+    return {
+        "features": np.concatenate(feats),
+        "view_room": np.asarray(view_room, np.int32),
+        "view": np.asarray(example_view, np.int32),
+        "text": np.asarray(texts, np.int32),
+        "goal": np.asarray(goals, np.float32),
+        "texts": np.asarray(list(sentences), dtype=str),
+        "encoder": np.asarray(image_encoder.id),
+        "render": np.asarray(bev.bev_settings_id(**render_opts)),
+        "seed": np.int64(seed),
+        "rooms": np.int64(num_rooms),
+    }
+
+
+def write(path: str | Path, num_rooms: int, views_per_room: int, *, image_encoder, seed: int = 0,
+          render_opts: dict | None = None, progress: bool = True) -> Path:  # fmt: skip
+    """:func:`build` into ``path`` (an ``.npz``, atomically); returns the path."""
+    path = Path(path)
+    write_npz(path, **build(num_rooms, views_per_room, image_encoder=image_encoder, seed=seed,
+                            render_opts=render_opts, progress=progress))  # fmt: skip
+    return path
+
+
+class GroundingSet:
+    """A grounding file loaded and checked: ``features``, ``view_room``, ``view``, ``text``, ``goal``, ``texts``,
+    ``encoder``, ``render`` as in the module docstring; ``room`` [N] is each example's room."""
+
+    KEYS = ("features", "view_room", "view", "text", "goal", "texts", "encoder", "render")
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            with np.load(self.path, allow_pickle=False) as z:
+                missing = [k for k in self.KEYS if k not in z.files]
+                if missing:
+                    raise ValueError(f"{self.path}: not a grounding file, it lacks {missing}")
+                d = {k: z[k] for k in self.KEYS}
+        except (OSError, ValueError, EOFError) as e:
+            if isinstance(e, ValueError) and str(self.path) in str(e):
+                raise
+            raise ValueError(f"{self.path}: cannot read the grounding file ({e})") from None
+        self.features = d["features"].astype(np.float32)
+        self.view_room = d["view_room"].astype(np.int64)
+        self.view, self.text = d["view"].astype(np.int64), d["text"].astype(np.int64)
+        self.goal = d["goal"].astype(np.float32)
+        self.texts = [str(t) for t in d["texts"]]
+        self.encoder, self.render = str(d["encoder"]), str(d["render"])
+        n = len(self.view)
+        if (self.features.ndim != 3 or self.goal.shape != (n, 2) or self.text.shape != (n,)
+                or self.view_room.shape != (len(self.features),)):  # fmt: skip
+            raise ValueError(f"{self.path}: inconsistent shapes: features {self.features.shape}, view_room "
+                             f"{self.view_room.shape}, view {self.view.shape}, text {self.text.shape}, goal "
+                             f"{self.goal.shape}")  # fmt: skip
+        if n and (self.view.max() >= len(self.features) or self.text.max() >= len(self.texts) or self.view.min() < 0
+                  or self.text.min() < 0):  # fmt: skip
+            raise ValueError(f"{self.path}: view or text indices out of range")
+        self.room = self.view_room[self.view]
+
+    def __len__(self) -> int:
+        return len(self.view)

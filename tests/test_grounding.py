@@ -1,0 +1,192 @@
+"""Grounding examples (scemos_jax/synth/grounding.py) and the view goal head trained on them: the file's
+contents (goals in the body frame of the view's pose), its checks, the loader's draws (reproducible from the
+position, split over processes) and a tiny planner run with goal_head="view", goal_input and data.grounding."""
+
+import numpy as np
+import pytest
+from test_planner_run import BATCH, PLANNER_CFG, ROOT, TOKENIZER_CFG
+from tiny_stage import persistent_compile_cache
+
+from scemos_jax.config import ConfigError
+from scemos_jax.data.format import DatasetError
+from scemos_jax.data.planner_data import PlannerLoader
+from scemos_jax.data.windows import window_index
+from scemos_jax.features.cache import find_text_cache, find_view_cache, prepare
+from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
+from scemos_jax.synth import grounding
+from scemos_jax.synth.world import WorldConfig, build_world
+from scemos_jax.training.metrics_log import read_metrics
+from scemos_jax.training.planner_run import load_planner, train_planner_main
+from scemos_jax.training.tokenizer_run import train_tokenizer_main
+
+pytestmark = pytest.mark.slow
+
+RENDER = {"resolution": 64, "spp": 4}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    base = tmp_path_factory.mktemp("grounding")
+    with persistent_compile_cache(base / "jax_cache"):
+        ds = build_world(base / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8, 10)), seed=0,
+                         progress=False)  # fmt: skip
+        enc = make_image_encoder("builtin-patchstats")
+        prepare(ds, image_encoder=enc, render_opts={**RENDER, "view": "ego"}, progress=False)
+        prepare(ds, image_encoder=enc, render_opts=RENDER, progress=False)  # a corner view too
+        path = grounding.write(base / "ground.npz", 3, 2, image_encoder=enc, render_opts=RENDER, progress=False)
+        yield {"ds": ds, "base": base, "path": path, "enc": enc}
+
+
+def test_examples_name_every_piece_of_furniture_with_its_body_frame_goal(world):
+    from scemos_jax.rotations import rotate_y
+    from scemos_jax.synth.rooms import generate_room
+
+    g = grounding.GroundingSet(world["path"])
+    assert g.features.shape == (6, 49, world["enc"].feature_dim) and g.encoder == world["enc"].id
+    assert g.view_room.tolist() == [0, 0, 1, 1, 2, 2] and (g.room == g.view_room[g.view]).all()
+    views = find_view_cache(world["ds"], view="ego")
+    assert g.render == views.key["render"]
+    # room 0, its first view: redraw the pose as build does and check every goal
+    room = generate_room(int(np.random.SeedSequence([0, grounding.ROOM_SEED_OFFSET, 0]).generate_state(1)[0]), "r")
+    furniture = [o for o in room.meta.objects if o.label not in ("floor", "wall")]
+    rng = np.random.default_rng([0, 0])
+    xz = grounding._free_spots(room.meta, rng, 2)[0]
+    h = float(rng.uniform(-np.pi, np.pi))
+    rows = np.flatnonzero(g.view == 0)
+    assert len(rows) == len(furniture)
+    for r, o in zip(rows, furniture):
+        c = (np.asarray(o.box_min) + np.asarray(o.box_max)) / 2
+        want = rotate_y(np.array([c[0] - xz[0], 0.0, c[2] - xz[1]]), -h)[[0, 2]]
+        np.testing.assert_allclose(g.goal[r], want, atol=1e-5)
+        text = g.texts[g.text[r]]
+        assert {"chair": ("chair", "seat"), "sofa": ("sofa", "couch", "settee")}.get(o.label, ("",))[0] in text \
+            or any(w in text for w in ("stair", "step", "platform", "podium", "stool", "seat", "couch", "settee",
+                                       "chair", "sofa", "table", "bench"))  # fmt: skip
+    # the same seed draws the same file
+    again = grounding.build(3, 2, image_encoder=world["enc"], render_opts=RENDER, progress=False)
+    np.testing.assert_array_equal(again["goal"], g.goal)
+    np.testing.assert_array_equal(again["features"], g.features)
+
+
+def test_bad_grounding_files_are_refused(world, tmp_path):
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, features=np.zeros((1, 49, 4), np.float32))
+    with pytest.raises(ValueError, match=r"bad\.npz: not a grounding file"):
+        grounding.GroundingSet(bad)
+    (tmp_path / "junk.npz").write_bytes(b"nope")
+    with pytest.raises(ValueError, match=r"junk\.npz: cannot read"):
+        grounding.GroundingSet(tmp_path / "junk.npz")
+
+
+def _loader(world, **kw):
+    ds = world["ds"]
+    text, views = find_text_cache(ds), find_view_cache(ds, view="ego")
+    n = len(window_index(ds, "train", 80, 20))
+    g = grounding.GroundingSet(world["path"])
+    return PlannerLoader(ds, "train", BATCH, tokens=np.zeros((n, 20), np.int32), text=text, views=views,
+                         grounding=g, grounding_text=make_text_encoder(None).encode(g.texts), **kw)  # fmt: skip
+
+
+def test_loader_draws_grounding_rows_from_its_position(world):
+    a, b = _loader(world), _loader(world)
+    first = next(a)
+    assert first["ground_image"].shape == (BATCH, 49, world["enc"].feature_dim + 4)
+    np.testing.assert_array_equal(first["ground_image"][:, :, -4:], np.tile([0.0, 1.0, 0.0, 0.0], (BATCH, 49, 1)))
+    second = next(a)
+    b.load_state_dict(a.state_dict())
+    a_next, b_next = next(a), next(b)
+    for k in ("ground_goal", "ground_text_tokens", "ground_image"):
+        np.testing.assert_array_equal(a_next[k], b_next[k])
+    assert not np.array_equal(first["ground_goal"], second["ground_goal"])
+    # two processes load the two halves of the same rows
+    halves = [_loader(world) for _ in range(2)]
+    for i, ld in enumerate(halves):
+        ld.set_process_shard(i, 2)
+    whole = next(_loader(world))
+    parts = [next(ld) for ld in halves]
+    np.testing.assert_array_equal(np.concatenate([p["ground_goal"] for p in parts]), whole["ground_goal"])
+
+
+def test_loader_refuses_examples_of_another_encoder(world, tmp_path):
+    other = grounding.write(tmp_path / "other.npz", 1, 1, image_encoder=world["enc"], progress=False)  # 224 px
+    ds = world["ds"]
+    g = grounding.GroundingSet(other)
+    n = len(window_index(ds, "train", 80, 20))
+    with pytest.raises(DatasetError, match=r"other\.npz: its views were encoded"):
+        PlannerLoader(ds, "train", BATCH, tokens=np.zeros((n, 20), np.int32), text=find_text_cache(ds),
+                      views=find_view_cache(ds, view="ego"), grounding=g,
+                      grounding_text=make_text_encoder(None).encode(g.texts))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def ground_run(world):
+    """A run folder whose tiny planner has the view goal head, the goal input and the grounding examples."""
+    from scemos_jax.training.refiner_run import train_refiner_main
+
+    runs = world["base"] / "runs"
+    with persistent_compile_cache(world["base"] / "jax_cache"):
+        tok = [f"data.path={world['ds'].root}", f"train.batch_size={BATCH}", "train.steps=2", "train.ckpt_every=2"]
+        assert train_tokenizer_main(TOKENIZER_CFG, runs / "tokenizer", tok, progress=False) == 0
+        over = ["features.view=ego", "model.goal_head=view", "model.goal_weight=1.0", "model.goal_input=True",
+                f"data.grounding={world['path']}", f"train.batch_size={BATCH}"]  # fmt: skip
+        assert train_planner_main(f"{PLANNER_CFG}:tiny", runs / "planner", over, progress=False) == 0
+        ref = [f"data.path={world['ds'].root}"]
+        assert train_refiner_main(str(ROOT / "experiments/refiner/default.py:tiny"), runs / "refiner", ref,
+                                  progress=False) == 0  # fmt: skip
+    return runs
+
+
+def test_tiny_planner_trains_the_view_head_on_grounding_examples(world, ground_run):
+    runs = ground_run
+    recs = read_metrics(runs / "planner" / "logs")
+    assert any("train/ground_error_m" in r for r in recs)
+    assert all(np.isfinite(r["train/ground_error_m"]) for r in recs if "train/ground_error_m" in r)
+    stage, state, _ = load_planner(runs / "planner")
+    assert stage.cfg.goal_input and stage.cfg.goal_head == "view" and "grounding" in state.params
+    with pytest.raises(ConfigError, match="goal_head=view"):
+        train_planner_main(f"{PLANNER_CFG}:tiny", runs / "planner2", ["features.view=ego",
+                           f"data.grounding={world['path']}"], progress=False)  # fmt: skip
+    with pytest.raises(ConfigError, match="corner view"):
+        train_planner_main(f"{PLANNER_CFG}:tiny", runs / "planner3", ["features.view=corner",
+                           "model.goal_head=view", "model.goal_weight=1.0"], progress=False)  # fmt: skip
+
+
+def test_generation_reports_the_goal_head_and_takes_a_told_goal(world, ground_run):
+    """Each segment records where the goal head put the target (world x, z: the start plus the body-frame
+    prediction turned by the heading); ``goal_at`` replaces it in the decoder; the evaluation's --oracle-goal
+    and goal_head_error_m."""
+    from scemos_jax.generation import Generator
+    from scemos_jax.models.planner import MotionPlanner
+    from scemos_jax.rotations import rotate_y
+
+    gen = Generator.load(ground_run)
+    scene = world["ds"].scenes[0].id
+    result, _ = gen.generate(scene, "walk to the chair", start=None, segments=2, seed=0)
+    assert result.goals.shape == (2, 2) and np.isfinite(result.goals).all()
+    x, z, h = result.starts[0]
+    feats = gen.image_encoder.encode(result.bev[0][None])
+    from scemos_jax.data.planner_data import image_input
+
+    image = image_input(feats, np.array([[0.0, 1.0, 0.0, 0.0]], np.float32))
+    tf = gen.text_encoder.encode(["walk to the chair"])
+    body, _ = gen.plan_stage.model.apply({"params": gen.plan_state.params}, tf.tokens, tf.mask, image,
+                                         method=MotionPlanner.predict_goal)  # fmt: skip
+    w = rotate_y(np.array([float(body[0, 0]), 0.0, float(body[0, 1])]), float(h))
+    np.testing.assert_allclose(result.goals[0], [x + w[0], z + w[2]], atol=1e-3)
+    told, _ = gen.generate(scene, "walk to the chair", start=tuple(result.starts[0]), segments=1, seed=0,
+                           goal_at=(x + 3.0, z))  # fmt: skip
+    same, _ = gen.generate(scene, "walk to the chair", start=tuple(result.starts[0]), segments=1, seed=0)
+    np.testing.assert_array_equal(same.tokens[0], result.tokens[0])
+    assert told.positions.shape == same.positions.shape
+
+
+def test_cli_writes_a_grounding_file(tmp_path, capsys):
+    from scemos_jax.cli import main
+
+    out = tmp_path / "g.npz"
+    args = ["data", "grounding", "--out", str(out), "--rooms", "2", "--views-per-room", "1", "--image-encoder",
+            "builtin-patchstats", "--resolution", "64", "--spp", "4"]  # fmt: skip
+    assert main(args) == 0
+    g = grounding.GroundingSet(out)
+    assert len(g.features) == 2 and g.view_room.tolist() == [0, 1] and len(g) >= 2
+    assert f"{len(g)} examples, 2 ego views of 2 rooms" in capsys.readouterr().out
