@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from scemos_jax.demo import SIZES as DEMO_SIZES
+
 DEFAULT_REFINE = "horizontal"  # = scemos_jax.generation.DEFAULT_REFINE (here so that --help stays instant)
 
 
@@ -373,8 +375,9 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("demo", help="the main job end to end on the built-in synthetic world")
     q.add_argument("--out", type=Path, default=Path("demo_out"))
     q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--size", default="demo", choices=("demo", "cpu"),
-                   help="demo: `make demo` (~15 min); cpu: the CPU recipe (more rooms, ego view; ~2 h)")  # fmt: skip
+    q.add_argument("--size", default="demo", choices=tuple(DEMO_SIZES),
+                   help="demo: `make demo` (~15 min); cpu: the CPU recipe (more rooms, ego view; ~2 h); cpu-ground: "
+                   "it with the view goal head, grounding examples and the goal fed to the decoder")  # fmt: skip
     q.add_argument(
         "--goal-weight",
         type=float,

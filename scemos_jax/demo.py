@@ -271,6 +271,19 @@ SIZES = {
     "cpu": DemoConfig(
         num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0
     ),
+    # the same with the view goal head, 240 rooms of grounding examples and the goal fed to the decoder: goal
+    # accuracy 0.091 / 0.114 (true / random headings) against 0.159 / 0.091 (experiments/generation/README.md)
+    "cpu-ground": DemoConfig(
+        num_scenes=24,
+        view="ego",
+        planner_steps=2000,
+        refiner_steps=600,
+        evaluator_steps=500,
+        goal_weight=1.0,
+        goal_head="view",
+        goal_input=True,
+        grounding_rooms=240,
+    ),
 }
 
 __all__ = ["SIZES", "DemoConfig", "run_demo"]

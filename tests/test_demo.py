@@ -6,6 +6,7 @@ import pytest
 
 from scemos_jax.config import load_config
 from scemos_jax.demo import SIZES, _exp
+from scemos_jax.models.planner import PlannerConfig
 from scemos_jax.scene.bev import VIEWS
 
 
@@ -17,4 +18,9 @@ def test_demo_sizes_name_configs_that_build(size, tmp_path, monkeypatch):
         config = load_config(_exp(getattr(cfg, field)))
         assert config.train.steps > 0, field
     assert cfg.view in VIEWS and cfg.num_scenes >= 3
+    # its planner options make a valid planner on the ego view's 7 x 7 patches
+    PlannerConfig(goal_weight=cfg.goal_weight, goal_head=cfg.goal_head, goal_input=cfg.goal_input, image_patches=49,
+                  image_dim=388)  # fmt: skip
+    assert cfg.goal_head == "token" or cfg.view == "ego"
+    assert not cfg.grounding_rooms or cfg.goal_head == "view"
     assert dataclasses.replace(cfg, seed=3).seed == 3

@@ -8,7 +8,7 @@ Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json
 ``recipe-cpu[-goal|-goal4]-<gt|random>.json`` (``scemos demo --size cpu --goal-weight 0|1|4``) and
 ``recipe-cpu-ground[-oracle-goal]-<gt|random>.json`` (the CPU recipe's planner with the view goal head, grounding
 examples and the goal fed to the decoder; ``--oracle-goal``: told the true goal), ``recipe-cpu-oracle-tokens-gt.json``
-(``--oracle-tokens`` on the recipe's world), ``grounding-probe.json`` (grounding_probe.py), and
+(``--oracle-tokens`` on the recipe's world), and
 rewrites the block between ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of
 experiments/generation/README.md. ``--check`` exits 1
 when the README's block is not what the results give.
@@ -126,19 +126,6 @@ def tables(results: Path) -> str:
             out.append("|---|---|---|")
             out += [f"| {label} | {h} | {r['metrics']['goal_head_error_m']:.2f} |" for label, h, r in head]
             out.append("")
-    probe = _load(results / "grounding-probe.json")
-    if probe:
-        out.append(f"**The view goal head alone** (`grounding_probe.py`, {probe['steps']} steps; error in m of the "
-                   "predicted target against its footprint centre, and the fraction within 0.5 m, in rooms the head "
-                   "never saw):")  # fmt: skip
-        out.append("")
-        names = [k for k in probe["runs"][0] if isinstance(probe["runs"][0][k], dict)]
-        out.append("| grounding rooms trained on | examples | " + " | ".join(names) + " |")
-        out.append("|---|---|" + "---|" * len(names))
-        for r in probe["runs"]:
-            cells = [f"{r[k]['error_m']:.2f} ({r[k]['within_0.5m']:.2f})" for k in names]
-            out.append(f"| {r['grounding_rooms']} | {r['grounding_examples']} | " + " | ".join(cells) + " |")
-        out.append("")
     tf = [_load(p) for p in sorted(results.glob("teacher-forced-*.json"))]
     if tf:
         out.append("**Teacher-forced next-token accuracy** of the planner (`teacher_forced.py`; train rooms against "
