@@ -349,7 +349,7 @@ class Generator:
     def predicted_goal(self, text_features, image) -> np.ndarray | None:
         """[2] body-frame (x, z) metres where the goal head puts the target (None without a view goal head)."""
         cfg = self.plan_stage.cfg
-        if cfg.goal_head != "view" or not (cfg.goal_weight > 0 or cfg.goal_input):
+        if cfg.goal_head != "view" or cfg.goal_weight <= 0:  # (goal_input needs both)
             return None
         text, mask = self._text(text_features)
         goal, _ = self._goal_fn(self.plan_state.params, text, mask, jnp.asarray(image, jnp.float32))
