@@ -69,6 +69,8 @@ def test_examples_name_every_piece_of_furniture_with_its_body_frame_goal(world):
 
 
 def test_bad_grounding_files_are_refused(world, tmp_path):
+    with pytest.raises(ValueError, match=">= 1 room"):
+        grounding.build(0, 10, image_encoder=world["enc"])
     bad = tmp_path / "bad.npz"
     np.savez(bad, features=np.zeros((1, 49, 4), np.float32))
     with pytest.raises(ValueError, match=r"bad\.npz: not a grounding file"):

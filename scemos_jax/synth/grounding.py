@@ -64,6 +64,8 @@ def build(num_rooms: int, views_per_room: int, *, image_encoder, seed: int = 0, 
     from scemos_jax.synth.rooms import generate_room
     from scemos_jax.synth.texts import describe
 
+    if num_rooms < 1 or views_per_room < 1:
+        raise ValueError(f"grounding examples need >= 1 room and view per room, got {num_rooms} x {views_per_room}")
     render_opts = {"view": "ego", **(render_opts or {})}
     if render_opts["view"] != "ego":
         raise ValueError("grounding examples are ego views (the goal head reads the target's place off them)")
