@@ -341,9 +341,8 @@ def config_diff(a: ConfigDict | Mapping, b: ConfigDict | Mapping, ignore: Iterab
     """Dotted keys whose values differ between two configs -> (value in a, value in b); missing: ``<absent>``."""
     fa, fb = flatten(config_to_dict(a)), flatten(config_to_dict(b))
     ignore = set(ignore)
-    absent = ABSENT
     return {
-        k: (fa.get(k, absent), fb.get(k, absent))
+        k: (fa.get(k, ABSENT), fb.get(k, ABSENT))
         for k in sorted(set(fa) | set(fb))
-        if k not in ignore and fa.get(k, absent) != fb.get(k, absent)
+        if k not in ignore and fa.get(k, ABSENT) != fb.get(k, ABSENT)
     }

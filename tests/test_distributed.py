@@ -14,8 +14,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
-
-from scemos_jax.synth.world import WorldConfig, build_world
+from world_helpers import tiny_world
 
 pytestmark = pytest.mark.slow
 
@@ -83,7 +82,7 @@ def _params(workdir: Path, step: int, like=None):
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("dist") / "world"
-    return build_world(root, WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8, 10)), seed=0, progress=False)
+    return tiny_world(root)
 
 
 def test_two_processes_train_like_one_and_resume_after_both_are_killed(world, tmp_path):

@@ -5,26 +5,24 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from world_helpers import RENDER, tiny_world
 
 from scemos_jax.bvh import bvh_positions
 from scemos_jax.features.cache import prepare
 from scemos_jax.features.encoders import make_image_encoder
 from scemos_jax.generation import GenerationError, Generator
 from scemos_jax.scene.mesh import SceneMeshError
-from scemos_jax.synth.world import WorldConfig, build_world
 from scemos_jax.training.planner_run import train_planner_main
 from scemos_jax.training.refiner_run import train_refiner_main
 from scemos_jax.training.tokenizer_run import train_tokenizer_main
 
 pytestmark = [pytest.mark.slow, pytest.mark.render]
-RENDER = {"resolution": 64, "spp": 4}
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("gen")
-    ds = build_world(root / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8.0, 10.0)), seed=0,
-                     progress=False)  # fmt: skip
+    ds = tiny_world(root / "world")
     prepare(ds, image_encoder=make_image_encoder("builtin-patchstats"), render_opts=RENDER, progress=False)
     data = [f"--config.data.path={ds.root}"]
     assert (

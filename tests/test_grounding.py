@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from test_planner_run import BATCH, PLANNER_CFG, ROOT, TOKENIZER_CFG
 from tiny_stage import persistent_compile_cache
+from world_helpers import RENDER, tiny_world
 
 from scemos_jax.config import ConfigError
 from scemos_jax.data.format import DatasetError
@@ -14,22 +15,18 @@ from scemos_jax.data.windows import window_index
 from scemos_jax.features.cache import find_text_cache, find_view_cache, prepare
 from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
 from scemos_jax.synth import grounding
-from scemos_jax.synth.world import WorldConfig, build_world
 from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.planner_run import load_planner, train_planner_main
 from scemos_jax.training.tokenizer_run import train_tokenizer_main
 
 pytestmark = pytest.mark.slow
 
-RENDER = {"resolution": 64, "spp": 4}
-
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     base = tmp_path_factory.mktemp("grounding")
     with persistent_compile_cache(base / "jax_cache"):
-        ds = build_world(base / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8, 10)), seed=0,
-                         progress=False)  # fmt: skip
+        ds = tiny_world(base / "world")
         enc = make_image_encoder("builtin-patchstats")
         prepare(ds, image_encoder=enc, render_opts={**RENDER, "view": "ego"}, progress=False)
         prepare(ds, image_encoder=enc, render_opts=RENDER, progress=False)  # a corner view too
@@ -50,7 +47,7 @@ def test_examples_name_every_piece_of_furniture_with_its_body_frame_goal(world):
     room = generate_room(int(np.random.SeedSequence([0, grounding.ROOM_SEED_OFFSET, 0]).generate_state(1)[0]), "r")
     furniture = [o for o in room.meta.objects if o.label not in ("floor", "wall")]
     rng = np.random.default_rng([0, 0])
-    xz = grounding._free_spots(room.meta, rng, 2)[0]
+    xz = grounding.view_spots(room.meta, rng, 2)[0]
     h = float(rng.uniform(-np.pi, np.pi))
     rows = np.flatnonzero(g.view == 0)
     assert len(rows) == len(furniture)

@@ -12,6 +12,7 @@ import jax
 import numpy as np
 import pytest
 from tiny_stage import persistent_compile_cache
+from world_helpers import RENDER, tiny_world
 
 from scemos_jax import cli
 from scemos_jax.config import ConfigError, load_config
@@ -20,7 +21,6 @@ from scemos_jax.data.planner_data import POSE_CHANNELS, PlannerLoader, pose_chan
 from scemos_jax.data.windows import WindowLoader, window_index
 from scemos_jax.features.cache import find_text_cache, find_view_cache, prepare
 from scemos_jax.features.encoders import make_image_encoder
-from scemos_jax.synth.world import WorldConfig, build_world
 from scemos_jax.training.loop import LOG_DIR
 from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.planner_run import (
@@ -48,10 +48,9 @@ BATCH = 4  # divides the 4 test devices; the world's train split has 7 windows
 def run(tmp_path_factory):
     base = tmp_path_factory.mktemp("planner_run")
     with persistent_compile_cache(base / "jax_cache"):
-        ds = build_world(base / "world", WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8, 10)), seed=0,
-                         progress=False)  # fmt: skip
+        ds = tiny_world(base / "world")
         stand_in = make_image_encoder("builtin-patchstats")
-        prepare(ds, image_encoder=stand_in, render_opts={"resolution": 64, "spp": 4}, progress=False)
+        prepare(ds, image_encoder=stand_in, render_opts=RENDER, progress=False)
         runs = base / "runs"
         tok_over = [f"data.path={ds.root}", f"train.batch_size={BATCH}", "train.steps=2", "train.ckpt_every=2"]
         assert train_tokenizer_main(TOKENIZER_CFG, runs / "tokenizer", tok_over, progress=False) == 0

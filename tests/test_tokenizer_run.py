@@ -8,6 +8,7 @@ import jax
 import numpy as np
 import pytest
 from ml_collections import ConfigDict
+from world_helpers import tiny_world
 
 from scemos_jax.cli import main
 from scemos_jax.config import ConfigError, load_config
@@ -17,7 +18,6 @@ from scemos_jax.evaluation.tokenizer_eval import evaluate_tokenizer
 from scemos_jax.models.tokenizer import ABLATIONS
 from scemos_jax.scene.occupancy import OccupancyGrid, OccupancyStack
 from scemos_jax.scene.raster import HeightRaster, RasterStack, dataset_rasters
-from scemos_jax.synth.world import WorldConfig, build_world
 from scemos_jax.training.checkpoint import Checkpointer
 from scemos_jax.training.metrics_log import read_metrics
 from scemos_jax.training.tokenizer_run import (
@@ -98,7 +98,7 @@ def test_every_config_builds_its_variant_at_every_size(name):
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("tok") / "world"
-    return build_world(root, WorldConfig(num_scenes=3, sequences_per_scene=1, seconds=(8, 10)), seed=0, progress=False)
+    return tiny_world(root)
 
 
 def test_stage_factory_builds_the_cues_each_variant_needs(world, tmp_path):

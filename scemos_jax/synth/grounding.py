@@ -37,22 +37,16 @@ from scemos_jax.fileio import write_npz
 
 # actions by label: the phrase a text uses for each kind of furniture (as the world's activities do)
 _KINDS = {"chair": "sit", "sofa": "sit", "stool": "sit", "platform": "step_up", "stairs": "step_up"}
+BODY_RADIUS = 0.33  # m: the clearance of a view's spot from walls and furniture (as generation's default start)
 ROOM_SEED_OFFSET = 1_000_003  # room seeds of this module never coincide with a world's (seed, i) rooms
 
 
-def _free_spots(meta, rng, n: int, margin: float = 0.35) -> np.ndarray:
-    """[n, 2] random floor points at least ``margin`` from the walls and outside every furniture footprint."""
-    lo, hi = np.asarray(meta.floor_min, np.float64) + margin, np.asarray(meta.floor_max, np.float64) - margin
-    boxes = [(np.asarray(o.box_min)[[0, 2]] - 0.15, np.asarray(o.box_max)[[0, 2]] + 0.15)
-             for o in meta.objects if o.label not in ("floor", "wall")]  # fmt: skip
-    out = []
-    for _ in range(200 * n):
-        p = rng.uniform(lo, hi)
-        if not any(((p > a) & (p < b)).all() for a, b in boxes):
-            out.append(p)
-            if len(out) == n:
-                break
-    return np.asarray(out, np.float64).reshape(-1, 2)
+def view_spots(meta, rng: np.random.Generator, n: int) -> np.ndarray:
+    """[n, 2] random floor points where a body stands (the navigation grid's free cells, as generation's
+    default start draws them)."""
+    from scemos_jax.synth.navigation import FreeSpace, random_free_point
+
+    return random_free_point(FreeSpace.from_meta(meta, body_radius=BODY_RADIUS), rng, n)
 
 
 def build(num_rooms: int, views_per_room: int, *, image_encoder, seed: int = 0, render_opts: dict | None = None,
@@ -81,7 +75,7 @@ def build(num_rooms: int, views_per_room: int, *, image_encoder, seed: int = 0, 
             rng = np.random.default_rng([seed, i])
             furniture = [o for o in meta.objects if o.label not in ("floor", "wall")]
             images = []
-            for xz in _free_spots(meta, rng, views_per_room):
+            for xz in view_spots(meta, rng, views_per_room):
                 h = float(rng.uniform(-np.pi, np.pi))
                 cam = bev.view_camera(mesh, meta, xz, h, **render_opts)
                 images.append(bev.render_bev(mesh, meta, xz, camera=cam, **render_opts))
