@@ -179,6 +179,7 @@ def cmd_eval_generation(args) -> int:
         heading=args.heading, refine=False if args.no_refine else args.refine_mode, guidance=args.guidance,
         name=args.name,
         progress=not args.no_progress, oracle=args.oracle_tokens, oracle_goal=args.oracle_goal,
+        candidates=args.candidates, select=args.select,
     )  # fmt: skip
 
 
@@ -193,6 +194,7 @@ def cmd_generate(args) -> int:
         args.run, args.scene, args.text, args.out, start=args.start, segments=args.segments, seed=args.seed,
         guidance=args.guidance, temperature=args.temperature, top_k=args.top_k, greedy=not args.sample,
         image_encoder=args.image_encoder, text_encoder=args.text_encoder, tokenizer=args.tokenizer,
+        candidates=args.candidates, select=args.select,
     )  # fmt: skip
 
 
@@ -347,6 +349,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="tell a goal-input planner the true target, not its goal head's (the decoder's ceiling)",
     )
+    q.add_argument("--candidates", type=int, default=1,
+                   help="plans per segment (the greedy one + sampled ones), keeping the one that stays on the floor"
+                        " and out of furniture best")  # fmt: skip
+    q.add_argument("--select", default="scene", choices=("scene", "goal"),
+                   help="with --candidates: score scene violations alone, or also the distance to the goal head's "
+                        "target")  # fmt: skip
     q.add_argument("--out", type=Path, required=True, help="result JSON (a .md table beside it)")
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=cmd_eval_generation)
@@ -362,6 +370,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--sample", action="store_true", help="sample tokens instead of argmax (the paper)")
     q.add_argument("--temperature", type=float, default=1.0)
     q.add_argument("--top-k", type=int, default=None)
+    q.add_argument("--candidates", type=int, default=1,
+                   help="plans per segment (the greedy one + sampled ones), keeping the one that stays on the floor"
+                        " and out of furniture best")  # fmt: skip
+    q.add_argument("--select", default="scene", choices=("scene", "goal"),
+                   help="with --candidates: score scene violations alone, or also the distance to the goal head's "
+                        "target")  # fmt: skip
     q.add_argument("--image-encoder", type=Path, default=None, help="the DINOv2 ONNX file the run was trained with")
     q.add_argument("--text-encoder", type=Path, default=None, help="the T5 ONNX file the run was trained with")
     q.add_argument("--tokenizer", type=Path, default=None)
@@ -376,8 +390,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", type=Path, default=Path("demo_out"))
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--size", default="demo", choices=tuple(DEMO_SIZES),
-                   help="demo: `make demo` (~15 min); cpu: the CPU recipe (more rooms, ego view; ~2 h); cpu-ground: "
-                   "it with the view goal head, grounding examples and the goal fed to the decoder")  # fmt: skip
+                   help="demo: `make demo` (~15 min); cpu: the CPU recipe (more rooms, ego view, view goal head on "
+                   "grounding examples, best of 8 plans; ~2 h); cpu-goal, cpu-ground: the recipes measured before "
+                   "it (experiments/generation/README.md)")  # fmt: skip
     q.add_argument(
         "--goal-weight",
         type=float,

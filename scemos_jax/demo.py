@@ -45,11 +45,19 @@ class DemoConfig:
     goal_weight: float = 0.0  # the planner's auxiliary goal loss (PlannerConfig.goal_weight; 0: the paper's)
     goal_head: str = "token"  # PlannerConfig.goal_head: "token" or "view" (needs view="ego")
     goal_input: bool = False  # PlannerConfig.goal_input: the view head's goal fed to the token decoder
+    goal_teacher_prob: float = 0.5  # PlannerConfig.goal_teacher_prob: rows fed the true goal in training
+    goal_every_token: bool = False  # PlannerConfig.goal_every_token: the fed goal reaches every token's input
+    token_keep_prob: float = 1.0  # PlannerConfig.token_keep_prob: input codes kept in training (1: no corruption)
+    candidates: int = 1  # plans per segment at generation, the best kept (Generator.generate)
     # grounding examples for the view goal head (scemos data grounding): rooms x views per room (0: none)
     grounding_rooms: int = 0
     grounding_views: int = 10
     eval_samples: int = 0  # test annotations scored by the generation evaluation (0: all)
     prompts: int = 3
+
+
+# the DemoConfig fields that are PlannerConfig fields of the same name
+PLANNER_FIELDS = ("goal_weight", "goal_head", "goal_input", "goal_teacher_prob", "goal_every_token", "token_keep_prob")
 
 
 def _exp(spec: str) -> str:
@@ -145,8 +153,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     render = {"view": cfg.view} if cfg.view != "corner" else {}
     report["prepare"] = timed("prepare", lambda: prepare(ds, image_encoder=image_encoder, render_opts=render))
 
-    goal = [f"--config.model.goal_weight={cfg.goal_weight}", f"--config.model.goal_head={cfg.goal_head}",
-            f"--config.model.goal_input={cfg.goal_input}"]  # fmt: skip
+    goal = [f"--config.model.{k}={getattr(cfg, k)}" for k in PLANNER_FIELDS]
     if cfg.grounding_rooms:
         from scemos_jax.synth import grounding
 
@@ -199,7 +206,8 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         path = out / "eval" / f"{heading}.json"
         if not path.exists():
             rec = timed(f"eval_generation_{heading}", lambda h=heading: evaluate_generation(
-                run, ev_dir, samples=cfg.eval_samples or None, seed=cfg.seed, heading=h, name="demo"))  # fmt: skip
+                run, ev_dir, samples=cfg.eval_samples or None, seed=cfg.seed, heading=h, name="demo",
+                candidates=cfg.candidates))  # fmt: skip
             write_json(path, rec)
         report["evaluation"][heading] = json.loads(path.read_text())
         m = report["evaluation"][heading]["metrics"]
@@ -216,7 +224,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     results = []
     for k, (prompt, obj) in enumerate(_prompts(ds, test_scene, rng, cfg.prompts)):
         t = time.perf_counter()
-        result, sc = gen.generate(test_scene, prompt, segments=2, seed=cfg.seed + k)
+        result, sc = gen.generate(test_scene, prompt, segments=2, seed=cfg.seed + k, candidates=cfg.candidates)
         files = result.save(out / "generated" / f"{k}", sc)
         end = result.positions[-1, 0, [0, 2]]
         start = result.positions[0, 0, [0, 2]]
@@ -264,26 +272,19 @@ def _markdown(r: dict) -> str:
 
 
 # `scemos demo --size NAME`: "demo" is `make demo` (about 15 minutes on 2 cores); "cpu" is the CPU recipe of
-# experiments/generation/README.md (more rooms, the ego view, longer planner training; about 2 hours).
+# experiments/generation/README.md (more rooms, the ego view, the view goal head on grounding examples, its goal
+# fed to every token, token corruption, the best of 8 plans per segment; about 2 hours); the others are the
+# recipes measured before it, kept so that their rows can be rerun.
+_RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0)
+_GROUND = dict(_RECIPE, goal_head="view", goal_input=True, grounding_rooms=240)
 SIZES = {
     "demo": DemoConfig(),
-    # the goal head: goal accuracy 0.159 against 0.114 without it on this size's world (experiments/generation)
-    "cpu": DemoConfig(
-        num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0
-    ),
-    # the same with the view goal head, 240 rooms of grounding examples and the goal fed to the decoder: goal
-    # accuracy 0.091 / 0.114 (true / random headings) against 0.159 / 0.091 (experiments/generation/README.md)
-    "cpu-ground": DemoConfig(
-        num_scenes=24,
-        view="ego",
-        planner_steps=2000,
-        refiner_steps=600,
-        evaluator_steps=500,
-        goal_weight=1.0,
-        goal_head="view",
-        goal_input=True,
-        grounding_rooms=240,
-    ),
+    # goal accuracy 0.341 from random headings against 0.114 for "cpu-ground" (experiments/generation/README.md)
+    "cpu": DemoConfig(**_GROUND, goal_teacher_prob=1.0, goal_every_token=True, token_keep_prob=0.5, candidates=8),
+    # the token goal head: goal accuracy 0.159 against 0.114 without it (true headings)
+    "cpu-goal": DemoConfig(**_RECIPE),
+    # the view goal head, 240 rooms of grounding examples and the goal fed to the decoder as one prefix slot
+    "cpu-ground": DemoConfig(**_GROUND),
 }
 
 __all__ = ["SIZES", "DemoConfig", "run_demo"]

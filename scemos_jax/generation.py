@@ -10,7 +10,12 @@ For each 80-frame segment:
    jitted ``lax.scan`` on the device that decodes each token once, carrying the decoder's convolution states
    (the decoder is causal, so frames already decoded never change when a later heightmap is added);
 4. refine the root trajectory with the refiner (it predicts the root from the local joint features);
-5. continue with the next segment, with a fresh view: its window starts where the last ``overlap`` tokens of
+5. (``candidates > 1``) plan that many token sequences at once -- the greedy one and sampled ones -- decode
+   them in one batch and keep the one that leaves the walkable floor and enters furniture least (the greedy one
+   on ties) and, with ``select="goal"`` and a view goal head, ends nearest the target that head reads off the
+   view (:func:`candidate_scores`; the planner's inputs stay the text and the view, the scene's geometry is the
+   user's mesh);
+6. continue with the next segment, with a fresh view: its window starts where the last ``overlap`` tokens of
    this one begin and its plan is forced to start with those tokens, so the decoder continues the same body
    motion across the seam (``overlap=0``: a fresh window from the last frame's position and heading only).
 
@@ -41,6 +46,14 @@ DEFAULT_OVERLAP = 4  # tokens (16 frames) a segment shares with the one before i
 # the scene-aware decoder's grounding (16-room world, test split: reconstruction contact 0.811 against 0.746,
 # penetration 36 against 71 mm; generation contact 0.646 against 0.637, penetration 343 against 372 mm).
 DEFAULT_REFINE = "horizontal"
+
+
+# candidate selection (candidates > 1): a segment's score is VIOLATION_WEIGHT_M x the fraction of its frames
+# whose pelvis leaves the floor or enters furniture, plus how much farther than GOAL_SLACK_M its last pelvis
+# lies from the goal head's target (m); the lowest score wins, ties to the greedy plan
+VIOLATION_WEIGHT_M = 4.0
+GOAL_SLACK_M = 0.5
+SELECTIONS = ("scene", "goal")  # what candidate selection scores: scene violations alone, or also the goal
 
 
 class GenerationError(ValueError):
@@ -143,6 +156,30 @@ def _crossfade(pos, quat, con, new_pos, new_quat, new_con) -> None:
 # ----------------------------------------------------------------------------------------------- scenes
 
 
+def candidate_scores(pelvis_xz, floor_min, floor_max, boxes_min, boxes_max, goal_xz=None, start_xz=None):
+    """Scores [N] (lower is better) of N candidate segments from their world pelvis paths ``pelvis_xz`` [N, T, 2].
+
+    ``VIOLATION_WEIGHT_M`` x the fraction of frames outside the floor rectangle or inside a box footprint
+    ([K, 2] each; boxes that contain ``goal_xz`` or ``start_xz`` or lie within GOAL_SLACK_M of the goal are
+    exempt: the target, and the seat a seated start is on), plus ``max(0, |end - goal| - GOAL_SLACK_M)`` when
+    ``goal_xz`` [2] is given."""
+    from scemos_jax.evaluation.generation_metrics import footprint_distance, scene_violation_frames
+
+    p = np.asarray(pelvis_xz, np.float64)
+    lo = np.asarray(boxes_min, np.float64).reshape(-1, 2)
+    hi = np.asarray(boxes_max, np.float64).reshape(-1, 2)
+    exempt = np.zeros(len(lo), bool)
+    for point, reach in ((goal_xz, GOAL_SLACK_M), (start_xz, 0.0)):
+        if point is not None and len(lo):
+            exempt |= footprint_distance(np.asarray(point, np.float64)[None], lo, hi) <= reach
+    bad = scene_violation_frames(p, floor_min, floor_max, lo, hi, exempt)  # [N, T]
+    score = VIOLATION_WEIGHT_M * bad.mean(axis=-1)
+    if goal_xz is not None:
+        miss = np.linalg.norm(p[:, -1] - np.asarray(goal_xz, np.float64), axis=-1) - GOAL_SLACK_M
+        score = score + np.maximum(miss, 0.0)
+    return score
+
+
 @dataclasses.dataclass
 class Scene:
     """A scene to generate in: mesh, optional metadata, its height raster as a one-scene stack."""
@@ -153,6 +190,14 @@ class Scene:
     stack: object  # RasterStack with one scene
     floor_min: tuple[float, float]
     floor_max: tuple[float, float]
+
+    @functools.cached_property
+    def boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground-plane footprints (min [K, 2], max [K, 2]; x, z) of the metadata's objects (none without it)."""
+        objs = [] if self.meta is None else [o for o in self.meta.objects if o.label not in ("floor", "wall")]
+        lo = np.asarray([np.asarray(o.box_min)[[0, 2]] for o in objs], np.float64).reshape(-1, 2)
+        hi = np.asarray([np.asarray(o.box_max)[[0, 2]] for o in objs], np.float64).reshape(-1, 2)
+        return lo, hi
 
     def check_start(self, x: float, z: float, margin: float = 0.2, furniture: bool = True) -> None:
         """Refuses a start outside the walkable floor (``margin`` m from the walls) or, with ``furniture``,
@@ -331,18 +376,20 @@ class Generator:
         return jnp.asarray(text_features.pooled, jnp.float32), None
 
     def plan(self, text_features, image, key, *, guidance, temperature, top_k, greedy, prefix=None,
-             goal=None) -> np.ndarray:  # fmt: skip
-        """Motion token indices [1, n] of one segment (always n codes: END is not allowed mid-motion), the first
-        ones forced to ``prefix`` [1, m] when given; ``goal`` [1, 2] (body-frame metres) replaces the goal head's
-        (goal-input planners; a diagnostic)."""
+             goal=None, rows: int = 1) -> np.ndarray:  # fmt: skip
+        """Motion token indices [rows, n] of one segment (always n codes: END is not allowed mid-motion), the
+        first ones forced to ``prefix`` [1, m] when given; ``goal`` [1, 2] (body-frame metres) replaces the goal
+        head's (goal-input planners; a diagnostic). ``rows`` > 1 plans that many from the same inputs at once
+        (different samples unless ``greedy``)."""
         from scemos_jax.models.planner import generate as planner_generate
 
         cfg = self.plan_stage.cfg
         text, mask = self._text(text_features)
+        rep = lambda a: None if a is None else jnp.repeat(jnp.asarray(a), rows, axis=0)  # noqa: E731
         plan = planner_generate(
-            self.plan_stage.model, self.plan_state.params, text, jnp.asarray(image, jnp.float32), key,
-            text_mask=mask, num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
-            top_k=top_k, greedy=greedy, allow_end=False, prefix_tokens=prefix, goal=goal,
+            self.plan_stage.model, self.plan_state.params, rep(text), rep(jnp.asarray(image, jnp.float32)), key,
+            text_mask=rep(mask), num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
+            top_k=top_k, greedy=greedy, allow_end=False, prefix_tokens=rep(prefix), goal=rep(goal),
         )  # fmt: skip
         return np.asarray(plan.tokens)
 
@@ -379,6 +426,8 @@ class Generator:
         overlap: int = DEFAULT_OVERLAP,
         tokens: np.ndarray | None = None,
         goal_at: tuple[float, float] | None = None,
+        candidates: int = 1,
+        select: str = "scene",
     ) -> tuple[GenerationResult, Scene]:
         """Generates ``segments`` segments for ``text`` in ``scene`` (a scene id, a mesh file, or a :class:`Scene`
         already loaded with :func:`load_scene`) from ``start`` = (x, z, heading).
@@ -395,7 +444,10 @@ class Generator:
         decoder's), True / "all" the whole root trajectory, False keeps the decoder's. ``tokens`` [segments, n]
         replaces the planner's tokens (a diagnostic: the evaluation's ground-truth-token oracle); ``goal_at``
         (world x, z) replaces the goal head's target for planners that take a goal (a diagnostic: the
-        evaluation's true-goal oracle)."""
+        evaluation's true-goal oracle). ``candidates`` > 1: each segment plans the greedy sequence and
+        ``candidates - 1`` sampled ones (``temperature``, ``top_k``), decodes them in one batch and keeps the best
+        by :func:`candidate_scores`: ``select="scene"`` by scene violations alone, ``"goal"`` also by the distance
+        to the goal head's target (or to ``goal_at``)."""
         from scemos_jax.data.planner_data import image_input, pose_channels
         from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
 
@@ -403,6 +455,12 @@ class Generator:
             raise GenerationError("the prompt is empty: describe the motion, e.g. 'walk to the chair and sit down'")
         if segments < 1:
             raise GenerationError(f"segments must be >= 1, got {segments}")
+        if candidates < 1 or (candidates > 1 and tokens is not None):
+            raise GenerationError(f"candidates must be >= 1 (1 with given tokens), got {candidates}")
+        if select not in SELECTIONS:
+            raise GenerationError(f"select must be one of {SELECTIONS}, got {select!r}")
+        if refine not in (False, True, "all", "horizontal"):
+            raise GenerationError(f"refine must be True, False, 'all' or 'horizontal', got {refine!r}")
         sc = scene if isinstance(scene, Scene) else load_scene(scene, self.dataset, self.raster_cell)
         if start is None:
             start = self._default_start(sc, seed)
@@ -442,26 +500,40 @@ class Generator:
                 w = R.rotate_y(np.array([body_goal[0], 0.0, body_goal[1]], np.float64), h)
                 goals.append((x + w[0], z + w[2]))
             if tokens is None:
-                idx = self.plan(text_f, image, jax.random.fold_in(key, s), guidance=guidance,
-                                temperature=temperature, top_k=top_k, greedy=greedy, prefix=prefix,
-                                goal=told)  # fmt: skip
+                seg_key = jax.random.fold_in(key, s)
+                opts = dict(guidance=guidance, top_k=top_k, prefix=prefix, goal=told)
+                idx = self.plan(text_f, image, seg_key, temperature=temperature, greedy=greedy, **opts)
+                if candidates > 1:
+                    more = self.plan(text_f, image, jax.random.fold_in(seg_key, 1), temperature=temperature,
+                                     greedy=False, rows=candidates - 1, **opts)  # fmt: skip
+                    idx = np.concatenate([idx, more])
             else:
                 idx = np.asarray(tokens, np.int32)[s : s + 1]
             timings["plan"] += time.perf_counter() - t
             t = time.perf_counter()
-            st = jnp.asarray([[x, z, h]], jnp.float32)
-            scene0 = jnp.zeros((1,), jnp.int32)
-            out, _, _ = self._decode(self.tok_state, jnp.asarray(idx, jnp.int32), st, scene0, context)
+            n = len(idx)
+            st = jnp.asarray([[x, z, h]] * n, jnp.float32)
+            out, _, _ = self._decode(self.tok_state, jnp.asarray(idx, jnp.int32), st, jnp.zeros((n,), jnp.int32),
+                                     context)  # fmt: skip
             out.block_until_ready()
             timings["decode"] += time.perf_counter() - t
             t = time.perf_counter()
             if refine:
-                if refine not in (True, "all", "horizontal"):
-                    raise GenerationError(f"refine must be True, False, 'all' or 'horizontal', got {refine!r}")
                 out = self._refine(self.ref_state.params, out, refine == "horizontal")
-            raw = np.asarray(denormalize(out, context["norm_mean"], context["norm_std"]))[0]
+            raws = np.asarray(denormalize(out, context["norm_mean"], context["norm_std"]))
             timings["refine"] += time.perf_counter() - t
-            pos = motion.decode_world_positions(raw, np.array([x, z, h], np.float32))
+            start_pose = np.array([x, z, h], np.float32)
+            best = 0
+            if n > 1:
+                paths = np.stack([motion.decode_world_positions(r, start_pose)[:, 0, [0, 2]] for r in raws])
+                goal_xz = goal_at if goal_at is not None else (None if body_goal is None else goals[-1])
+                goal_xz = goal_xz if select == "goal" else None
+                scores = candidate_scores(paths, sc.floor_min, sc.floor_max, *sc.boxes, goal_xz=goal_xz,
+                                          start_xz=(x, z))  # fmt: skip
+                best = int(np.argmin(scores))
+                idx = idx[best : best + 1]
+            raw = raws[best]
+            pos = motion.decode_world_positions(raw, start_pose)
             rot = motion.decode_rotations(raw)
             rot[:, 0] = R.yaw_matrix(np.full(len(rot), h, np.float32)) @ rot[:, 0]
             quat = R.matrix_to_quat(rot)
@@ -507,7 +579,8 @@ class Generator:
 
 
 def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guidance=2.0, temperature=1.0,
-                  top_k=None, greedy=True, image_encoder=None, text_encoder=None, tokenizer=None) -> int:  # fmt: skip
+                  top_k=None, greedy=True, image_encoder=None, text_encoder=None, tokenizer=None,
+                  candidates=1, select="scene") -> int:  # fmt: skip
     """What ``scemos generate`` runs; prints the written files and per-stage timings."""
     from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
 
@@ -517,7 +590,8 @@ def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guid
         text_encoder=make_text_encoder(text_encoder, tokenizer=tokenizer) if text_encoder else None,
     )
     result, sc = gen.generate(scene, text, start=start, segments=segments, seed=seed, guidance=guidance,
-                              temperature=temperature, top_k=top_k, greedy=greedy)  # fmt: skip
+                              temperature=temperature, top_k=top_k, greedy=greedy, candidates=candidates,
+                              select=select)  # fmt: skip
     files = result.save(out, sc)
     print(f"generated {len(result.positions)} frames for {result.text!r} in {result.scene}")
     for k, v in files.items():
@@ -526,4 +600,5 @@ def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guid
     return 0
 
 
-__all__ = ["GenerationError", "GenerationResult", "Generator", "generate_main", "load_scene", "make_causal_decoder"]
+__all__ = ["GenerationError", "GenerationResult", "Generator", "candidate_scores", "generate_main", "load_scene",
+           "make_causal_decoder"]

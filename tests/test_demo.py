@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 
 from scemos_jax.config import load_config
-from scemos_jax.demo import SIZES, _exp
+from scemos_jax.demo import PLANNER_FIELDS, SIZES, _exp
 from scemos_jax.models.planner import PlannerConfig
 from scemos_jax.scene.bev import VIEWS
 
@@ -19,8 +19,8 @@ def test_demo_sizes_name_configs_that_build(size, tmp_path, monkeypatch):
         assert config.train.steps > 0, field
     assert cfg.view in VIEWS and cfg.num_scenes >= 3
     # its planner options make a valid planner on the ego view's 7 x 7 patches
-    PlannerConfig(goal_weight=cfg.goal_weight, goal_head=cfg.goal_head, goal_input=cfg.goal_input, image_patches=49,
-                  image_dim=388)  # fmt: skip
+    PlannerConfig(**{k: getattr(cfg, k) for k in PLANNER_FIELDS}, image_patches=49, image_dim=388)
+    assert cfg.candidates >= 1
     assert cfg.goal_head == "token" or cfg.view == "ego"
     assert not cfg.grounding_rooms or cfg.goal_head == "view"
     assert dataclasses.replace(cfg, seed=3).seed == 3

@@ -10,7 +10,7 @@ from world_helpers import RENDER, tiny_world
 from scemos_jax.bvh import bvh_positions
 from scemos_jax.features.cache import prepare
 from scemos_jax.features.encoders import make_image_encoder
-from scemos_jax.generation import GenerationError, Generator
+from scemos_jax.generation import GenerationError, Generator, candidate_scores, load_scene
 from scemos_jax.scene.mesh import SceneMeshError
 from scemos_jax.training.planner_run import train_planner_main
 from scemos_jax.training.refiner_run import train_refiner_main
@@ -84,6 +84,28 @@ def test_generate_on_a_user_mesh(gen, tmp_path):
     assert sc.name == "my_room" and result.positions.shape == (80, 22, 3)
     np.testing.assert_allclose(result.positions[0, 0, [0, 2]], [9.0, 10.0], atol=1e-4)
     assert np.isfinite(result.positions).all()
+
+
+def test_candidates_keep_the_plan_that_scores_best(gen, run):
+    """candidates=N plans the greedy sequence and N - 1 sampled ones and keeps the best by candidate_scores:
+    never worse than the greedy plan alone, one of the sampled ones when it scores better, reproducible."""
+    _, ds = run
+    scene = ds.scene_ids[-1]
+    sc = load_scene(scene, ds)
+    lo, hi = sc.floor_min, sc.floor_max
+    start = (lo[0] + 0.4, (lo[1] + hi[1]) / 2, np.pi)  # beside a wall, facing it: the greedy plan may leave
+    score = lambda r: candidate_scores(r.positions[None, :, 0, [0, 2]], lo, hi, *sc.boxes, start_xz=start[:2])[0]  # noqa: E731
+    greedy, _ = gen.generate(sc, "walk forward", start=start, seed=3, allow_inside=True)
+    best, _ = gen.generate(sc, "walk forward", start=start, seed=3, allow_inside=True, candidates=6)
+    assert score(best) <= score(greedy) + 1e-9
+    if score(best) < score(greedy):
+        assert not np.array_equal(best.tokens, greedy.tokens)
+    again, _ = gen.generate(sc, "walk forward", start=start, seed=3, allow_inside=True, candidates=6)
+    np.testing.assert_array_equal(again.positions, best.positions)
+    with pytest.raises(GenerationError, match="candidates must be"):
+        gen.generate(sc, "walk forward", start=start, candidates=0)
+    with pytest.raises(GenerationError, match="select must be one of"):
+        gen.generate(sc, "walk forward", start=start, candidates=2, select="nearest")
 
 
 def test_clear_errors(gen, run, tmp_path):

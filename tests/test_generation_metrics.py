@@ -374,3 +374,26 @@ def test_scene_violations():
     assert scene_violations(batch, floor_min, floor_max, boxes_min, boxes_max, mask=[False, True]) == 0.0
     with pytest.raises(ValueError, match="exempt has 1 entries"):
         scene_violations(path, floor_min, floor_max, boxes_min, boxes_max, exempt=[True])
+
+
+def test_candidate_scores_count_violations_and_the_miss_beyond_the_slack():
+    from scemos_jax.generation import GOAL_SLACK_M, VIOLATION_WEIGHT_M, candidate_scores
+
+    t = np.linspace(0.0, 1.0, 11)[:, None]
+    floor = ((0.0, 0.0), (4.0, 4.0))
+    box = (np.array([[2.0, 2.0]]), np.array([[3.0, 3.0]]))  # a table in the middle of the room
+    inside = np.concatenate([np.full((11, 1), 1.0), 1.0 + 2.0 * t], axis=1)  # (1, 1) -> (1, 3): on the floor
+    out = np.concatenate([np.full((11, 1), 3.5), 3.0 + t], axis=1)  # (3.5, 3) -> (3.5, 4): ends on the wall
+    leave = np.concatenate([np.full((11, 1), 3.5), 3.0 + 2.0 * t], axis=1)  # 5 of 11 frames past the wall
+    cross = np.concatenate([0.5 + 3.0 * t, np.full((11, 1), 2.5)], axis=1)  # through the table
+    s = candidate_scores(np.stack([inside, out, leave, cross]), *floor, *box)
+    through = np.mean((cross[:, 0] > 2.0) & (cross[:, 0] < 3.0))
+    np.testing.assert_allclose(s, [0.0, 0.0, VIOLATION_WEIGHT_M * 5 / 11, VIOLATION_WEIGHT_M * through])
+    # the target is exempt (a goal on or beside it), and so is what a seated start sits on
+    np.testing.assert_allclose(candidate_scores(cross[None], *floor, *box, goal_xz=(3.4, 2.5))[0],
+                               max(np.linalg.norm(cross[-1] - (3.4, 2.5)) - GOAL_SLACK_M, 0.0))  # fmt: skip
+    np.testing.assert_allclose(candidate_scores(cross[None], *floor, *box, start_xz=(2.5, 2.5)), [0.0])
+    # the goal term: 0 within the slack, the excess beyond it
+    g = candidate_scores(np.stack([inside, inside]), *floor, *box, goal_xz=(1.0, 3.0 + GOAL_SLACK_M + 0.7))
+    np.testing.assert_allclose(g, [0.7, 0.7])
+    assert candidate_scores(inside[None], *floor, np.zeros((0, 2)), np.zeros((0, 2)), goal_xz=(1.2, 3.0))[0] == 0.0

@@ -11,6 +11,7 @@ import pytest
 from scemos_jax.models.planner import (
     MotionPlanner,
     PlannerConfig,
+    corrupt_tokens,
     generate,
     sample_drop_masks,
     teacher_forcing,
@@ -519,7 +520,67 @@ def test_goal_input_teacher_rows_feed_the_true_goal():
         assert (abs(float(t1["token_loss"]) - float(t2["token_loss"])) > 1e-6) == depends
 
 
+def test_goal_every_token_reaches_each_step_and_the_cache_still_matches():
+    """goal_every_token adds a projection of the fed goal to every token's input as well as its prefix slot: it
+    starts at zero (a fresh model equals the slot-only one), once trained it changes the logits, the cached
+    decoder still equals the full forward, and a row that drops its condition still ignores the goal."""
+    cfg = tiny(goal_weight=1.0, goal_head="view", goal_input=True, image_patches=9, goal_every_token=True)
+    base = PlannerConfig(**{**cfg.__dict__, "goal_every_token": False})
+    batch = _ground_batch(cfg, n=4)
+    fresh = PlannerStage(cfg).init_state(jax.random.key(0), batch).params
+    assert set(fresh) - set(PlannerStage(base).init_state(jax.random.key(0), batch).params) == {"goal_token_proj"}
+    assert not np.any(np.asarray(fresh["goal_token_proj"]["kernel"]))
+    m, params = init(cfg)  # generic non-zero weights, as after training
+    text, mask, image = inputs(cfg)
+    told = np.asarray([[1.0, 2.0], [-2.0, 0.5], [0.0, -3.0]], np.float32)
+    plan = generate(m, params, text, image, jax.random.key(0), text_mask=mask, num_tokens=4, return_logits=True,
+                    allow_end=False, goal=told)  # fmt: skip
+    toks = jnp.concatenate([jnp.full((B, 1), cfg.start_id), plan.tokens[:, :3]], axis=1)
+    kw = dict(goal=told, goal_mask=np.ones(B, bool))
+    full = m.apply({"params": params}, toks, text, mask, image, **kw)
+    np.testing.assert_allclose(np.asarray(plan.logits), np.asarray(full), rtol=1e-4, atol=1e-4)
+    slot_only = MotionPlanner(base).apply({"params": params}, toks, text, mask, image, **kw)
+    assert not np.allclose(np.asarray(slot_only[:, 1:]), np.asarray(full[:, 1:]), atol=1e-4)
+    drop = jnp.ones((B,), bool)
+    a = m.apply({"params": params}, toks, text, mask, image, drop_text=drop, drop_image=drop, **kw)
+    b = m.apply({"params": params}, toks, text, mask, image, drop_text=drop, drop_image=drop,
+                goal=told + 3.0, goal_mask=np.ones(B, bool))  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_corrupt_tokens_replaces_codes_only_at_the_given_rate():
+    cfg = tiny(codebook_size=64, max_tokens=20, token_keep_prob=0.6)
+    codes = np.random.default_rng(0).integers(0, 64, (400, 20))
+    codes[::3, 15:] = cfg.end_id  # shorter sequences: END then PAD
+    inputs_, _, _, _ = teacher_forcing(codes, cfg)
+    out = np.asarray(corrupt_tokens(inputs_, jax.random.key(1), cfg))
+    inp = np.asarray(inputs_)
+    special = inp >= cfg.codebook_size  # START, END, PAD
+    np.testing.assert_array_equal(out[special], inp[special])
+    assert out[~special].min() >= 0 and out[~special].max() < cfg.codebook_size
+    changed = np.mean(out[~special] != inp[~special])
+    assert changed == pytest.approx(0.4 * (1 - 1 / 64), abs=0.02)  # a redrawn code may equal the old one
+    np.testing.assert_array_equal(np.asarray(corrupt_tokens(inputs_, jax.random.key(1), cfg)), out)
+    assert not np.array_equal(np.asarray(corrupt_tokens(inputs_, jax.random.key(2), cfg)), out)
+    same = PlannerConfig(**{**cfg.__dict__, "token_keep_prob": 1.0})
+    np.testing.assert_array_equal(np.asarray(corrupt_tokens(inputs_, jax.random.key(1), same)), inp)
+    # the training step corrupts its inputs (same parameters, batch and key: a different loss), evaluation never
+    small = tiny(token_keep_prob=0.5)
+    batch = random_planner_batch(small, 8, text_len=S)
+    clean, noisy = PlannerStage(tiny()), PlannerStage(small)
+    state = clean.init_state(jax.random.key(0), batch)
+    _, m1 = clean.train_step(state, batch, jax.random.key(5))
+    _, m2 = noisy.train_step(state, batch, jax.random.key(5))
+    assert abs(float(m1["loss"]) - float(m2["loss"])) > 1e-4
+    assert float(clean.eval_step(state.params, batch)["loss"]) == float(noisy.eval_step(state.params, batch)["loss"])
+
+
 def test_view_goal_head_config_errors():
+    with pytest.raises(ValueError, match="goal_every_token needs goal_input"):
+        tiny(goal_every_token=True)
+    for p in (0.0, 1.5):
+        with pytest.raises(ValueError, match="token_keep_prob must be in"):
+            tiny(token_keep_prob=p)
     with pytest.raises(ValueError, match="square patch grid"):
         tiny(goal_weight=1.0, goal_head="view", image_patches=5)
     with pytest.raises(ValueError, match="goal_input needs"):

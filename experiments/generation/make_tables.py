@@ -10,8 +10,9 @@ Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json
 examples and the goal fed to the decoder; ``--oracle-goal``: told the true goal), ``recipe-cpu-oracle-tokens-gt.json``
 (``--oracle-tokens`` on the recipe's world), and
 rewrites the block between ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of
-experiments/generation/README.md. ``--check`` exits 1
-when the README's block is not what the results give.
+experiments/generation/README.md and the short summary between ``<!-- generation-summary:start -->`` and
+``<!-- generation-summary:end -->`` of the top-level README.md. ``--check`` exits 1 when a block is not what the
+results give.
 """
 
 from __future__ import annotations
@@ -37,8 +38,22 @@ RECIPES = (
     ("the same, told the true goal (diagnostic)", "recipe-cpu-ground-oracle-goal"),
     ("the same, always the true goal in training (goal_teacher_prob 1)", "recipe-cpu-ground-t1"),
     ("that one told the true goal (diagnostic)", "recipe-cpu-ground-t1-oracle-goal"),
+    ("goal fed to every token too (goal_every_token), true goals in training", "recipe-cpu-every"),
+    ("that one told the true goal (diagnostic)", "recipe-cpu-every-oracle-goal"),
+    ("+ token corruption (token_keep_prob 0.5)", "recipe-cpu-every-c5"),
+    ("that one told the true goal (diagnostic)", "recipe-cpu-every-c5-oracle-goal"),
+    ("+ the best of 8 plans per segment: the CPU recipe (`--size cpu`)", "recipe-cpu-every-c5-best8"),
+    ("goal_teacher_prob 1 row above, best of 8 plans per segment", "recipe-cpu-ground-t1-best8"),
     ("decoding the true tokens (the tokenizer's ceiling)", "recipe-cpu-oracle-tokens"),
 )
+# the README's summary: (label, metric key, how it is read, better) over the recipe rows that are not diagnostics
+SUMMARY = (
+    ("R-precision top-1 (pools of 32)", "r1", ">= 0.5", max),
+    ("goal accuracy (annotations that must move)", "goal_accuracy", ">= 0.6", max),
+    ("scene violations (fraction of frames)", "scene_violations", "<= 0.01", min),
+    ("direction cosine (walks)", "direction_cosine", "", max),
+)
+SUMMARY_START, SUMMARY_END = "<!-- generation-summary:start -->", "<!-- generation-summary:end -->"
 
 
 def _load(path: Path):
@@ -181,21 +196,71 @@ def tables(results: Path) -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
+def _value(m: dict, key: str):
+    return m["r_precision"]["top1"]["mean"] if key == "r1" else m.get(key)
+
+
+def summary(results: Path) -> str:
+    """The top-level README's short table: the 16-room world's ground truth and ours row, and the best CPU recipe
+    row per metric and protocol (diagnostic rows apart: told the true goal, decoding the true tokens)."""
+    ours = {h: _load(results / f"ours-{h}.json") for h in ("gt", "random")}
+    recipes = [(label, h, _load(results / f"{stem}-{h}.json")) for label, stem in RECIPES for h in ("gt", "random")]
+    recipes = [(label, h, r) for label, h, r in recipes if r]
+    plain = [(label, h, r) for label, h, r in recipes if not r.get("oracle_goal") and not r.get("oracle_tokens")]
+    told = [(h, r["metrics"]) for _, h, r in recipes if r.get("oracle_goal")]
+    true_tokens = [(h, r["metrics"]) for _, h, r in recipes if r.get("oracle_tokens")]
+    if not ours["gt"] or not plain:
+        return ""
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    out = ["| what | ground truth | ours (16-room world, true / random headings) | best CPU recipe row, true headings "
+           "| best CPU recipe row, random headings | target (issue 10) |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for label, key, target, better in SUMMARY:
+        cells = [fmt(_value(ours["gt"]["ground_truth"], key)),
+                 " / ".join(fmt(_value(ours[h]["metrics"], key)) for h in ("gt", "random") if ours[h])]  # fmt: skip
+        for h in ("gt", "random"):
+            rows = [(_value(r["metrics"], key), name) for name, hh, r in plain if hh == h]
+            rows = [x for x in rows if x[0] is not None]
+            v, name = better(rows, key=lambda x: x[0]) if rows else (None, "")
+            cells.append(f"{fmt(v)} ({name})" if rows else "-")
+        out.append(f"| {label} | " + " | ".join(cells) + f" | {target} |")
+    for label, recs in (("the planner told the true goal (`--oracle-goal`), range over rows", told),
+                        ("decoding the true tokens (the planner's ceiling)", true_tokens)):  # fmt: skip
+        if recs:
+            def span(k, recs=recs):
+                lo, hi = min(m[k] for _, m in recs), max(m[k] for _, m in recs)
+                return f"{lo:.3f}" if lo == hi else f"{lo:.3f}-{hi:.3f}"
+
+            heads = " and ".join(sorted({"true" if h == "gt" else "random" for h, _ in recs}, reverse=True))
+            out.append(f"| {label} | | | goal {span('goal_accuracy')}, violations {span('scene_violations')}, "
+                       f"direction {span('direction_cosine')} ({heads} headings) | | |")  # fmt: skip
+    return "\n".join(out) + "\n"
+
+
+def _fill(text: str, start: str, end: str, body: str, where: Path) -> str:
+    if start not in text or end not in text:
+        raise SystemExit(f"{where}: no {start} ... {end} block to fill")
+    head, rest = text.split(start, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{start}\n{body}{end}{tail}"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--results", type=Path, default=HERE / "results")
     p.add_argument("--readme", type=Path, default=HERE / "README.md")
     p.add_argument("--check", action="store_true")
+    p.add_argument("--top-readme", type=Path, default=ROOT / "README.md", help="gets the short summary table")
     args = p.parse_args(argv)
-    text = args.readme.read_text()
-    if START not in text or END not in text:
-        raise SystemExit(f"{args.readme}: no {START} ... {END} block to fill")
-    head, rest = text.split(START, 1)
-    _, tail = rest.split(END, 1)
-    new = f"{head}{START}\n{tables(args.results)}{END}{tail}"
+    stale = False
+    for path, start, end, body in ((args.readme, START, END, tables(args.results)),
+                                   (args.top_readme, SUMMARY_START, SUMMARY_END, summary(args.results))):  # fmt: skip
+        text = path.read_text()
+        new = _fill(text, start, end, body, path)
+        stale |= new != text
+        if not args.check:
+            path.write_text(new)
     if args.check:
-        return 0 if new == text else 1
-    args.readme.write_text(new)
+        return int(stale)
     print(tables(args.results), end="")
     return 0
 

@@ -99,6 +99,14 @@ class PlannerConfig:
     # probability goal_teacher_prob. The goal is a function of the text and the view only, as for a user.
     goal_input: bool = False
     goal_teacher_prob: float = 0.5
+    # with goal_input in "prefix" mode: also add a projection of the goal to every motion token's input, so
+    # each step sees the goal directly instead of finding it among the prefix slots; the projection starts at
+    # zero (a vector of the goal slot's O(1) scale would drown the 0.02-scale token embeddings at the start)
+    goal_every_token: bool = False
+    # training only: each input code (not START) is kept with this probability and otherwise replaced by a
+    # uniformly drawn code (T2M-GPT's corruption), so the next token must be read from the conditioning, not
+    # only continued from the tokens before it; 1.0: off
+    token_keep_prob: float = 1.0
     # computation dtype of the dense layers ("bfloat16" on accelerators); parameters, the residual stream, the
     # softmax and the logits stay float32
     dtype: str = "float32"
@@ -130,6 +138,10 @@ class PlannerConfig:
         if self.goal_input and (self.goal_head != "view" or self.goal_weight <= 0):
             raise ValueError("PlannerConfig.goal_input needs goal_head='view' and goal_weight > 0 (the goal it feeds "
                              "is the view head's, trained by the goal loss)")  # fmt: skip
+        if self.goal_every_token and not self.goal_input:
+            raise ValueError("PlannerConfig.goal_every_token needs goal_input (it adds the fed goal to every token)")
+        if not 0.0 < self.token_keep_prob <= 1.0:
+            raise ValueError(f"PlannerConfig.token_keep_prob must be in (0, 1], got {self.token_keep_prob}")
         if not 0.0 <= self.goal_teacher_prob <= 1.0:
             raise ValueError(f"PlannerConfig.goal_teacher_prob must be in [0, 1], got {self.goal_teacher_prob}")
         for name in ("num_layers", "num_heads", "width", "mlp_ratio", "codebook_size", "max_tokens", "text_dim",
@@ -361,6 +373,9 @@ class MotionPlanner(nn.Module):
             self.goal_proj = nn.Dense(c.width, name="goal_proj")
             self.null_goal = self.param("null_goal", init, (c.width,))
             self.goal_slot = self.param("goal_slot", init, (c.width,))  # position + type of the goal's prefix slot
+            if c.goal_every_token and c.conditioning == "prefix":
+                zeros = nn.initializers.zeros
+                self.goal_token_proj = nn.Dense(c.width, kernel_init=zeros, bias_init=zeros, name="goal_token_proj")
         self.drop = nn.Dropout(c.dropout)
 
     # -- conditioning
@@ -382,12 +397,15 @@ class MotionPlanner(nn.Module):
         b = image.shape[0]
         drop_text = jnp.zeros((b,), bool) if drop_text is None else drop_text
         drop_image = jnp.zeros((b,), bool) if drop_image is None else drop_image
-        goal_vec = None
+        goal_vec, goal_add = None, jnp.zeros((b, c.width))
         if c.goal_input:
             if goal is None:
                 goal = self.grounding(text, text_mask, image)[0]
-            goal_vec = self.goal_proj(goal_features(jax.lax.stop_gradient(goal)))
-            goal_vec = jnp.where((drop_text | drop_image)[:, None], self.null_goal[None], goal_vec)  # [B, W]
+            gf = goal_features(jax.lax.stop_gradient(goal))
+            dropped = (drop_text | drop_image)[:, None]
+            goal_vec = jnp.where(dropped, self.null_goal[None], self.goal_proj(gf))  # [B, W]
+            if c.goal_every_token and c.conditioning == "prefix":
+                goal_add = jnp.where(dropped, 0.0, self.goal_token_proj(gf))
         img = self.image_proj(image.astype(jnp.float32))  # [B, P, W]
         txt = self.text_proj(text.astype(jnp.float32))  # [B, S, W] or [B, W]
         if c.text_input == "pooled":
@@ -415,7 +433,7 @@ class MotionPlanner(nn.Module):
             masks.append(jnp.ones((b, 1), bool))
         prefix = jnp.concatenate(parts, axis=1)
         mask = jnp.concatenate(masks, axis=1)
-        return Conditioning(prefix, mask, jnp.zeros((b, c.width)))
+        return Conditioning(prefix, mask, goal_add)
 
     def _embed_tokens(self, tokens, positions, cond: Conditioning):
         """tokens [B, T] int, positions [T] int -> [B, T, W]."""
@@ -533,6 +551,17 @@ def teacher_forcing(tokens, cfg: PlannerConfig):
     inputs = jnp.concatenate([jnp.full((b, 1), cfg.start_id, jnp.int32), targets[:, :-1]], axis=1)
     weights = (pos <= len_c).astype(jnp.float32)
     return inputs, targets, weights, lengths
+
+
+def corrupt_tokens(inputs, key: jax.Array, cfg: PlannerConfig):
+    """Teacher-forcing inputs [B, T] with each code (ids < K; START, END and PAD stay) kept with probability
+    ``cfg.token_keep_prob`` and otherwise replaced by a code drawn uniformly from [0, K); targets are unchanged."""
+    if cfg.token_keep_prob >= 1.0:
+        return inputs
+    k_keep, k_code = jax.random.split(key)
+    keep = jax.random.uniform(k_keep, inputs.shape) < cfg.token_keep_prob
+    random = jax.random.randint(k_code, inputs.shape, 0, cfg.codebook_size, dtype=inputs.dtype)
+    return jnp.where(keep | (inputs >= cfg.codebook_size), inputs, random)
 
 
 def planner_loss(logits, targets, weights):

@@ -24,8 +24,8 @@ times the same loss on the grounding examples when the batch has them.
 The context is unused (pass None).
 
 RNG: ``key`` is the run's base key; the step folds in ``state.step`` and derives the named streams "dropout",
-"cond" (classifier-free-guidance drop masks) and "goal" (which rows feed the true goal, ``model.goal_input``)
-from it, so a resumed run draws the same numbers.
+"cond" (classifier-free-guidance drop masks), "goal" (which rows feed the true goal, ``model.goal_input``) and
+"corrupt" (which input codes are replaced, ``model.token_keep_prob``) from it, so a resumed run draws the same numbers.
 
 :class:`~scemos_jax.training.optim.OptimConfig` (``OptimConfig.cosine()``: AdamW, linear warm-up then cosine
 decay, global-norm clipping, weight decay on dense kernels only) is the optimiser of every stage.
@@ -45,13 +45,14 @@ from scemos_jax.models.planner import (
     MotionPlanner,
     PlannerConfig,
     check_text,
+    corrupt_tokens,
     planner_loss,
     teacher_forcing,
 )
 from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.state import TrainState
 
-STREAMS = {"dropout": 1, "cond": 2, "goal": 3}  # named RNG streams, folded into the per-step key
+STREAMS = {"dropout": 1, "cond": 2, "goal": 3, "corrupt": 4}  # named RNG streams, folded into the per-step key
 
 
 def planner_batch_spec(cfg: PlannerConfig, batch_size: int, num_tokens: int | None = None,
@@ -175,6 +176,7 @@ class PlannerStage:
         key = jax.random.fold_in(key, state.step)
         dropout_key = jax.random.fold_in(key, STREAMS["dropout"])
         cond_key = jax.random.fold_in(key, STREAMS["cond"])
+        inputs = corrupt_tokens(inputs, jax.random.fold_in(key, STREAMS["corrupt"]), self.cfg)
         goal, teacher = None, None
         if self.cfg.goal_input:  # rows with a target feed the true goal with probability goal_teacher_prob
             u = jax.random.uniform(jax.random.fold_in(key, STREAMS["goal"]), (inputs.shape[0],))
