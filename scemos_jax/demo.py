@@ -279,7 +279,8 @@ _RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600,
 _GROUND = dict(_RECIPE, goal_head="view", goal_input=True, grounding_rooms=240)
 SIZES = {
     "demo": DemoConfig(),
-    # goal accuracy 0.341 from random headings against 0.114 for "cpu-ground" (experiments/generation/README.md)
+    # from random / true headings: goal accuracy 0.295 / 0.227 and scene violations 0.024 / 0.027 of the frames,
+    # against 0.114 / 0.091 and 0.078 / 0.090 for "cpu-ground" (experiments/generation/README.md)
     "cpu": DemoConfig(**_GROUND, goal_teacher_prob=1.0, goal_every_token=True, token_keep_prob=0.5, candidates=8),
     # the token goal head: goal accuracy 0.159 against 0.114 without it (true headings)
     "cpu-goal": DemoConfig(**_RECIPE),

@@ -5,7 +5,9 @@
 Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
 ``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]), ``curve-*.json`` (curves.py) and
 ``teacher-forced-*.json`` (teacher_forced.py), ``sweep-*.json`` (evaluations at other guidance scales)
-``recipe-cpu[-goal|-goal4]-<gt|random>.json`` (``scemos demo --size cpu --goal-weight 0|1|4``) and
+``recipe-cpu[-goal|-goal4]-<gt|random>.json`` (``scemos demo --size cpu-goal --goal-weight 0|1|4``),
+``recipe-cpu-every*`` (the planner's goal in every token, token corruption, the best of N plans; the last is
+``scemos demo --size cpu``) and
 ``recipe-cpu-ground[-oracle-goal]-<gt|random>.json`` (the CPU recipe's planner with the view goal head, grounding
 examples and the goal fed to the decoder; ``--oracle-goal``: told the true goal), ``recipe-cpu-oracle-tokens-gt.json``
 (``--oracle-tokens`` on the recipe's world), and
@@ -42,8 +44,12 @@ RECIPES = (
     ("that one told the true goal (diagnostic)", "recipe-cpu-every-oracle-goal"),
     ("+ token corruption (token_keep_prob 0.5)", "recipe-cpu-every-c5"),
     ("that one told the true goal (diagnostic)", "recipe-cpu-every-c5-oracle-goal"),
-    ("+ the best of 8 plans per segment: the CPU recipe (`--size cpu`)", "recipe-cpu-every-c5-best8"),
-    ("goal_teacher_prob 1 row above, best of 8 plans per segment", "recipe-cpu-ground-t1-best8"),
+    ("+ the best of 8 plans per segment by scene violations: the CPU recipe (`--size cpu`)",
+     "recipe-cpu-every-c5-best8"),
+    ("the same, the best of 8 by violations and the goal head's target (`--select goal`)",
+     "recipe-cpu-every-c5-best8goal"),
+    ("the goal_teacher_prob 1 row, the best of 8 by violations and its goal head's target",
+     "recipe-cpu-ground-t1-best8goal"),
     ("decoding the true tokens (the tokenizer's ceiling)", "recipe-cpu-oracle-tokens"),
 )
 # the README's summary: (label, metric key, how it is read, better) over the recipe rows that are not diagnostics
@@ -117,10 +123,12 @@ def tables(results: Path) -> str:
     recipes = [(label, recs) for label, recs in recipes if any(r for _, r in recs)]
     if recipes:
         r0 = next(r for _, recs in recipes for _, r in recs if r)
-        steps = ", ".join(f"{label}: planner step {next(r for _, r in recs if r)['planner_step']}"
-                          for label, recs in recipes)  # fmt: skip
-        out.append(f"**The CPU recipe** (`scemos demo --size cpu [--goal-weight W]`: its own 24-room world, DINOv2 "
-                   f"ViT-S/14 features of the ego view; {steps}; {r0['num_samples']} test annotations, "
+        per = [(label, next(r for _, r in recs if r)["planner_step"]) for label, recs in recipes]
+        steps = (f"planner step {per[0][1]} in every row" if len({st for _, st in per}) == 1
+                 else ", ".join(f"{label}: planner step {st}" for label, st in per))  # fmt: skip
+        out.append(f"**The CPU recipe** (`scemos demo --size cpu-goal [--goal-weight W]`, `--size cpu-ground`, "
+                   f"`--size cpu`: their own 24-room world, DINOv2 ViT-S/14 features of the ego view; {steps}; "
+                   f"{r0['num_samples']} test annotations, "
                    f"{r0['metrics']['goal_samples']} of which must move to their goal):")  # fmt: skip
         out.append("")
         out.append(markdown_header())
