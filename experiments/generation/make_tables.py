@@ -46,6 +46,8 @@ RECIPES = (
     ("that one told the true goal (diagnostic)", "recipe-cpu-every-c5-oracle-goal"),
     ("+ the best of 8 plans per segment by scene violations: the CPU recipe (`--size cpu`)",
      "recipe-cpu-every-c5-best8"),
+    ("the CPU recipe's planner trained 3000 steps instead of 2000 (greedy)", "recipe-cpu-every-c5-3k"),
+    ("the 3000-step planner, the best of 8 plans by scene violations", "recipe-cpu-every-c5-3k-best8"),
     ("the same, the best of 8 by violations and the goal head's target (`--select goal`)",
      "recipe-cpu-every-c5-best8goal"),
     ("the goal_teacher_prob 1 row, the best of 8 by violations and its goal head's target",
