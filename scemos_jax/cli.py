@@ -13,6 +13,7 @@ from pathlib import Path
 from scemos_jax.demo import SIZES as DEMO_SIZES
 
 DEFAULT_REFINE = "horizontal"  # = scemos_jax.generation.DEFAULT_REFINE (here so that --help stays instant)
+SELECTIONS = ("scene", "goal")  # = scemos_jax.generation.SELECTIONS
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -210,6 +211,16 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _candidate_args(q: argparse.ArgumentParser) -> None:
+    """--candidates / --select of `scemos generate` and `scemos eval generation` (Generator.generate's)."""
+    q.add_argument("--candidates", type=int, default=1,
+                   help="plans per segment (the greedy one + sampled ones), keeping the one that stays on the floor"
+                        " and out of furniture best")  # fmt: skip
+    q.add_argument("--select", default="scene", choices=SELECTIONS,
+                   help="with --candidates: score scene violations alone, or also the distance to the goal head's "
+                        "target")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="scemos", description="SceMoS in JAX: text- and scene-driven human motion.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -349,12 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="tell a goal-input planner the true target, not its goal head's (the decoder's ceiling)",
     )
-    q.add_argument("--candidates", type=int, default=1,
-                   help="plans per segment (the greedy one + sampled ones), keeping the one that stays on the floor"
-                        " and out of furniture best")  # fmt: skip
-    q.add_argument("--select", default="scene", choices=("scene", "goal"),
-                   help="with --candidates: score scene violations alone, or also the distance to the goal head's "
-                        "target")  # fmt: skip
+    _candidate_args(q)
     q.add_argument("--out", type=Path, required=True, help="result JSON (a .md table beside it)")
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=cmd_eval_generation)
@@ -370,12 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--sample", action="store_true", help="sample tokens instead of argmax (the paper)")
     q.add_argument("--temperature", type=float, default=1.0)
     q.add_argument("--top-k", type=int, default=None)
-    q.add_argument("--candidates", type=int, default=1,
-                   help="plans per segment (the greedy one + sampled ones), keeping the one that stays on the floor"
-                        " and out of furniture best")  # fmt: skip
-    q.add_argument("--select", default="scene", choices=("scene", "goal"),
-                   help="with --candidates: score scene violations alone, or also the distance to the goal head's "
-                        "target")  # fmt: skip
+    _candidate_args(q)
     q.add_argument("--image-encoder", type=Path, default=None, help="the DINOv2 ONNX file the run was trained with")
     q.add_argument("--text-encoder", type=Path, default=None, help="the T5 ONNX file the run was trained with")
     q.add_argument("--tokenizer", type=Path, default=None)

@@ -180,6 +180,13 @@ def candidate_scores(pelvis_xz, floor_min, floor_max, boxes_min, boxes_max, goal
     return score
 
 
+def footprints(objects) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-plane footprints (min [K, 2], max [K, 2]; x, z, float64) of scene-metadata objects."""
+    lo = np.asarray([np.asarray(o.box_min)[[0, 2]] for o in objects], np.float64).reshape(-1, 2)
+    hi = np.asarray([np.asarray(o.box_max)[[0, 2]] for o in objects], np.float64).reshape(-1, 2)
+    return lo, hi
+
+
 @dataclasses.dataclass
 class Scene:
     """A scene to generate in: mesh, optional metadata, its height raster as a one-scene stack."""
@@ -193,11 +200,9 @@ class Scene:
 
     @functools.cached_property
     def boxes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Ground-plane footprints (min [K, 2], max [K, 2]; x, z) of the metadata's objects (none without it)."""
-        objs = [] if self.meta is None else [o for o in self.meta.objects if o.label not in ("floor", "wall")]
-        lo = np.asarray([np.asarray(o.box_min)[[0, 2]] for o in objs], np.float64).reshape(-1, 2)
-        hi = np.asarray([np.asarray(o.box_max)[[0, 2]] for o in objs], np.float64).reshape(-1, 2)
-        return lo, hi
+        """Ground-plane footprints of the metadata's furniture (none without metadata): :func:`footprints`."""
+        return footprints([] if self.meta is None else [o for o in self.meta.objects
+                                                        if o.label not in ("floor", "wall")])  # fmt: skip
 
     def check_start(self, x: float, z: float, margin: float = 0.2, furniture: bool = True) -> None:
         """Refuses a start outside the walkable floor (``margin`` m from the walls) or, with ``furniture``,
@@ -385,7 +390,7 @@ class Generator:
 
         cfg = self.plan_stage.cfg
         text, mask = self._text(text_features)
-        rep = lambda a: None if a is None else jnp.repeat(jnp.asarray(a), rows, axis=0)  # noqa: E731
+        rep = lambda a: a if a is None or rows == 1 else jnp.repeat(jnp.asarray(a), rows, axis=0)  # noqa: E731
         plan = planner_generate(
             self.plan_stage.model, self.plan_state.params, rep(text), rep(jnp.asarray(image, jnp.float32)), key,
             text_mask=rep(mask), num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
@@ -523,17 +528,17 @@ class Generator:
             raws = np.asarray(denormalize(out, context["norm_mean"], context["norm_std"]))
             timings["refine"] += time.perf_counter() - t
             start_pose = np.array([x, z, h], np.float32)
+            worlds = [motion.decode_world_positions(r, start_pose) for r in raws]  # [T, J, 3] per candidate
             best = 0
             if n > 1:
-                paths = np.stack([motion.decode_world_positions(r, start_pose)[:, 0, [0, 2]] for r in raws])
+                paths = np.stack([w[:, 0, [0, 2]] for w in worlds])
                 goal_xz = goal_at if goal_at is not None else (None if body_goal is None else goals[-1])
                 goal_xz = goal_xz if select == "goal" else None
                 scores = candidate_scores(paths, sc.floor_min, sc.floor_max, *sc.boxes, goal_xz=goal_xz,
                                           start_xz=(x, z))  # fmt: skip
                 best = int(np.argmin(scores))
                 idx = idx[best : best + 1]
-            raw = raws[best]
-            pos = motion.decode_world_positions(raw, start_pose)
+            raw, pos = raws[best], worlds[best]
             rot = motion.decode_rotations(raw)
             rot[:, 0] = R.yaw_matrix(np.full(len(rot), h, np.float32)) @ rot[:, 0]
             quat = R.matrix_to_quat(rot)
@@ -600,5 +605,5 @@ def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guid
     return 0
 
 
-__all__ = ["GenerationError", "GenerationResult", "Generator", "candidate_scores", "generate_main", "load_scene",
-           "make_causal_decoder"]
+__all__ = ["GenerationError", "GenerationResult", "Generator", "candidate_scores", "footprints", "generate_main",
+           "load_scene", "make_causal_decoder"]

@@ -397,3 +397,10 @@ def test_candidate_scores_count_violations_and_the_miss_beyond_the_slack():
     g = candidate_scores(np.stack([inside, inside]), *floor, *box, goal_xz=(1.0, 3.0 + GOAL_SLACK_M + 0.7))
     np.testing.assert_allclose(g, [0.7, 0.7])
     assert candidate_scores(inside[None], *floor, np.zeros((0, 2)), np.zeros((0, 2)), goal_xz=(1.2, 3.0))[0] == 0.0
+
+
+def test_the_cli_mirrors_generation_defaults():
+    """The CLI keeps copies of generation's choices so that `--help` does not import JAX; they must agree."""
+    from scemos_jax import cli, generation
+
+    assert cli.SELECTIONS == generation.SELECTIONS and cli.DEFAULT_REFINE == generation.DEFAULT_REFINE

@@ -148,7 +148,7 @@ class _SceneInfo:
     """Per scene: the height raster and the footprints the violation and goal scores need."""
 
     def __init__(self, ds, scene: str, raster_cell: float):
-        from scemos_jax.generation import load_scene
+        from scemos_jax.generation import footprints, load_scene
         from scemos_jax.scene.raster import scene_raster
 
         self.scene = load_scene(scene, ds, raster_cell)  # what generation runs in, loaded once per scene
@@ -157,8 +157,7 @@ class _SceneInfo:
         self.raster = scene_raster(ds.scene_mesh_path(scene), raster_cell, cache=cache)  # the unpadded float64 one
         objs = [o for o in self.meta.objects if o.label != "floor"]
         self.names = [o.name for o in objs]
-        self.lo = np.asarray([np.asarray(o.box_min)[[0, 2]] for o in objs], np.float64).reshape(-1, 2)
-        self.hi = np.asarray([np.asarray(o.box_max)[[0, 2]] for o in objs], np.float64).reshape(-1, 2)
+        self.lo, self.hi = footprints(objs)
 
     def exempt(self, target: str | None, gt_pelvis_xz: np.ndarray) -> np.ndarray:
         """[K] bool: the target and every object whose footprint the ground-truth pelvis enters."""
