@@ -169,6 +169,7 @@ def test_eval_generation_end_to_end(run, evaluator, tmp_path):
     assert main([*args, str(out), "--no-progress"]) == 0
     rec = json.loads(out.read_text())
     assert rec["num_samples"] == 4 and rec["refine"] == "horizontal" and rec["heading"] == "gt"
+    assert rec["planner_rooms"] == sum(s.split == "train" for s in run[1].scenes)
     m, gt = rec["metrics"], rec["ground_truth"]
     for key in ("fid", "mm_dist", "pfc", "foot_skating_cm_s", "contact", "goal_accuracy_all", "scene_violations"):
         assert np.isfinite(m[key]) and np.isfinite(gt[key]), key

@@ -212,6 +212,29 @@ def test_windows_without_text_are_left_out(run):
         _loader(run, tokens=tokens[:3])
 
 
+def test_max_scenes_keeps_the_first_rooms_of_the_split(run):
+    """data.max_scenes=N trains on the windows of the split's first N rooms only (the rooms curve)."""
+    ds = copy.copy(run["ds"])
+    # the val room joins the train split: two train rooms
+    moved = {s.id for s in ds.scenes if s.split == "val"}
+    ds.scenes = tuple(dataclasses.replace(s, split="train") if s.id in moved else s for s in ds.scenes)
+    ds.sequences = tuple(dataclasses.replace(s, split="train") if s.scene in moved else s for s in ds.sequences)
+    all_windows = window_index(ds, "train", 80, 20)
+    tokens = np.arange(len(all_windows) * 20, dtype=np.int32).reshape(-1, 20) % 32
+    kw = dict(tokens=tokens, text=find_text_cache(ds), views=find_view_cache(ds), shuffle=False, drop_remainder=False)
+    every = PlannerLoader(ds, "train", 2, **kw)
+    train_rooms = [s.id for s in ds.scenes if s.split == "train"]
+    room_of = np.asarray([ds.sequences[int(i)].scene for i in every.windows[:, 0]])
+    assert set(room_of) == set(train_rooms)  # both rooms have text windows
+    for n in (1, 2):
+        loader = PlannerLoader(ds, "train", 2, max_scenes=n, **kw)
+        np.testing.assert_array_equal(loader.rows, every.rows[np.isin(room_of, train_rooms[:n])])
+        np.testing.assert_array_equal(loader.tokens, tokens[loader.rows])
+    for bad in (3, -1):
+        with pytest.raises(ValueError, match=r"max_scenes must be in 1\.\.2"):
+            PlannerLoader(ds, "train", 2, max_scenes=bad, **kw)
+
+
 def test_planner_resumes_from_its_checkpoint(run):
     workdir = run["planner"]
     assert checkpoint_steps(workdir) == [2, 4]

@@ -191,16 +191,18 @@ def tables(results: Path) -> str:
         out.append("")
     curves = [_load(p) for p in sorted(results.glob("curve-*.json"))]
     if curves:
-        out.append("**Curves** (`curves.py`: one planner run's checkpoints, test split):")
+        out.append("**Curves** (`curves.py`: one planner run's checkpoints, or planners trained on the first N "
+                   "training rooms; test split):")  # fmt: skip
         out.append("")
-        out.append("| run | world | starts | planner step | goal acc. | goal acc. (object) | dir. cos | violations "
-                   "| R@1 |")  # fmt: skip
-        out.append("|---|---|---|---|---|---|---|---|---|")
+        out.append("| run | world | starts | planner step | training rooms | goal acc. | goal acc. (object) | dir. cos "
+                   "| violations | R@1 |")  # fmt: skip
+        out.append("|---|---|---|---|---|---|---|---|---|---|")
         for c in curves:
             for p in c["points"]:
                 cells = [p.get(k) for k in ("goal_accuracy", "goal_accuracy_object", "direction_cosine",
                                             "scene_violations", "r_precision_top1")]  # fmt: skip
                 out.append(f"| {c['label']} | {Path(c['dataset']).parent.name} | {c['heading']} | {p['step']} | "
+                           f"{p.get('rooms') or '-'} | "
                            + " | ".join("-" if v is None else f"{v:.3f}" for v in cells) + " |")  # fmt: skip
         out.append("")
     return "\n".join(out).rstrip() + "\n"

@@ -67,4 +67,6 @@ def get_config(arg=None):
     c.data.path = ""  # "": the tokenizer's dataset
     # a `scemos data grounding` file: extra (ego view, text, target) examples for model.goal_head="view"
     c.data.grounding = ""
+    # 0: every room of data.split; N: only its first N rooms (the curve against the number of training rooms)
+    c.data.max_scenes = 0
     return c

@@ -118,6 +118,8 @@ class PlannerLoader(WindowLoader):
         ``text_tokens`` + ``text_mask``, "pooled" gives ``text_pooled`` (PlannerConfig.text_input).
       views: the dataset's :class:`~scemos_jax.features.cache.ViewCache`.
       batch_size, seed, shuffle, drop_remainder, repeat: as WindowLoader.
+      max_scenes: 0 keeps every room of the split; N keeps only the windows of its first N rooms (in the
+        dataset's scene order), for a curve against the number of training rooms.
 
     Windows without text (text index -1) are left out: the planner learns p(tokens | text, scene). Batches::
 
@@ -164,6 +166,7 @@ class PlannerLoader(WindowLoader):
         repeat: bool = True,
         grounding=None,
         grounding_text=None,
+        max_scenes: int = 0,
     ):
         if text_input not in ("tokens", "pooled"):
             raise ValueError(f"PlannerLoader: text_input must be 'tokens' or 'pooled', got {text_input!r}")
@@ -181,7 +184,14 @@ class PlannerLoader(WindowLoader):
         if len(text.pooled) != len(ds.texts):
             raise ValueError(f"{ds.root}: the text cache has {len(text.pooled)} rows for {len(ds.texts)} texts")
         # the parent indexed every window; keep the text ones (the position and the epoch order count these)
-        rows = np.flatnonzero(all_windows[:, 2] >= 0)
+        keep = all_windows[:, 2] >= 0
+        if max_scenes:
+            split_scenes = [ds.scene_index[s.id] for s in ds.scenes if s.split == split]
+            if not 0 < max_scenes <= len(split_scenes):
+                raise ValueError(f"{ds.root}: max_scenes must be in 1..{len(split_scenes)} (the rooms of split "
+                                 f"{split!r}) or 0 for all, got {max_scenes}")  # fmt: skip
+            keep &= np.isin(self._scene_of_seq[all_windows[:, 0]], split_scenes[:max_scenes])
+        rows = np.flatnonzero(keep)
         n = len(rows)
         self.batches_per_epoch = n // self.batch_size if drop_remainder else -(-n // self.batch_size)
         if self.batches_per_epoch == 0:

@@ -56,6 +56,7 @@ sample choice, random headings, the generation seeds (``seed + k``) and the metr
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from pathlib import Path
@@ -315,6 +316,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "num_samples": len(todo),
         "evaluator_step": int(ev.state.step),
         "planner_step": int(gen.plan_state.step),
+        "planner_rooms": planner_rooms(Path(run), ds),
         "metrics": _embedding_scores(ev, gen_emb, text_emb, text_ids, gt_emb, seed)
         | _motion_scores(gen_pos, todo, scenes, ds)
         | seam_scores(gen_pos, seams)
@@ -325,6 +327,17 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "seconds": round(time.perf_counter() - t0, 1),
     }
     return record
+
+
+def planner_rooms(run: Path, ds) -> int | None:
+    """How many rooms the run's planner was trained on (its split's, or the first ``data.max_scenes`` of them);
+    None when the run folder has no planner config (a generator built in memory)."""
+    path = run / "planner" / "config.json"
+    if not path.is_file():
+        return None
+    data = json.loads(path.read_text()).get("data", {})
+    rooms = sum(s.split == data.get("split", "train") for s in ds.scenes)
+    return int(data.get("max_scenes") or rooms)
 
 
 def _get(m: dict, key: str):

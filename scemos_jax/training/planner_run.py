@@ -325,7 +325,7 @@ def make_loader(
         dataset, config.data.split, config.train.batch_size, tokens=tokens, text=text, views=views,
         text_input=config.model.text_input, seed=config.train.seed, length=config.data.window,
         stride=config.data.stride, shuffle=True, drop_remainder=True, repeat=True, grounding=grounding,
-        grounding_text=grounding_text,
+        grounding_text=grounding_text, max_scenes=int((config.get("data") or {}).get("max_scenes", 0)),
     )  # fmt: skip
 
 
