@@ -180,7 +180,7 @@ def cmd_eval_generation(args) -> int:
         heading=args.heading, refine=False if args.no_refine else args.refine_mode, guidance=args.guidance,
         name=args.name,
         progress=not args.no_progress, oracle=args.oracle_tokens, oracle_goal=args.oracle_goal,
-        candidates=args.candidates, select=args.select,
+        candidates=args.candidates, select=args.select, max_candidates=args.max_candidates,
     )  # fmt: skip
 
 
@@ -195,7 +195,7 @@ def cmd_generate(args) -> int:
         args.run, args.scene, args.text, args.out, start=args.start, segments=args.segments, seed=args.seed,
         guidance=args.guidance, temperature=args.temperature, top_k=args.top_k, greedy=not args.sample,
         image_encoder=args.image_encoder, text_encoder=args.text_encoder, tokenizer=args.tokenizer,
-        candidates=args.candidates, select=args.select,
+        candidates=args.candidates, select=args.select, max_candidates=args.max_candidates,
     )  # fmt: skip
 
 
@@ -219,6 +219,9 @@ def _candidate_args(q: argparse.ArgumentParser) -> None:
     q.add_argument("--select", default="scene", choices=SELECTIONS,
                    help="with --candidates: score scene violations alone, or also the distance to the goal head's "
                         "target")  # fmt: skip
+    q.add_argument("--max-candidates", type=int, default=None, metavar="M",
+                   help="with --candidates N: draw N more plans at a time while the best still leaves the floor or "
+                        "enters furniture, up to M in all")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

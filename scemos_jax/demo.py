@@ -49,6 +49,7 @@ class DemoConfig:
     goal_every_token: bool = False  # PlannerConfig.goal_every_token: the fed goal reaches every token's input
     token_keep_prob: float = 1.0  # PlannerConfig.token_keep_prob: input codes kept in training (1: no corruption)
     candidates: int = 1  # plans per segment at generation, the best kept (Generator.generate)
+    max_candidates: int = 0  # more rounds of `candidates` plans while the best violates, up to this many (0: none)
     # grounding examples for the view goal head (scemos data grounding): rooms x views per room (0: none)
     grounding_rooms: int = 0
     grounding_views: int = 10
@@ -207,7 +208,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         if not path.exists():
             rec = timed(f"eval_generation_{heading}", lambda h=heading: evaluate_generation(
                 run, ev_dir, samples=cfg.eval_samples or None, seed=cfg.seed, heading=h, name="demo",
-                candidates=cfg.candidates))  # fmt: skip
+                candidates=cfg.candidates, max_candidates=cfg.max_candidates or None))  # fmt: skip
             write_json(path, rec)
         report["evaluation"][heading] = json.loads(path.read_text())
         m = report["evaluation"][heading]["metrics"]
@@ -224,7 +225,8 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     results = []
     for k, (prompt, obj) in enumerate(_prompts(ds, test_scene, rng, cfg.prompts)):
         t = time.perf_counter()
-        result, sc = gen.generate(test_scene, prompt, segments=2, seed=cfg.seed + k, candidates=cfg.candidates)
+        result, sc = gen.generate(test_scene, prompt, segments=2, seed=cfg.seed + k, candidates=cfg.candidates,
+                                  max_candidates=cfg.max_candidates or None)  # fmt: skip
         files = result.save(out / "generated" / f"{k}", sc)
         end = result.positions[-1, 0, [0, 2]]
         start = result.positions[0, 0, [0, 2]]
@@ -271,17 +273,25 @@ def _markdown(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-# `scemos demo --size NAME`: "demo" is `make demo` (about 15 minutes on 2 cores); "cpu" is the CPU recipe of
-# experiments/generation/README.md (more rooms, the ego view, the view goal head on grounding examples, its goal
-# fed to every token, token corruption, the best of 8 plans per segment; about 2 hours); the others are the
-# recipes measured before it, kept so that their rows can be rerun.
+# `scemos demo --size NAME`: "demo" is `make demo` (the CPU recipe's planner levers at the demo's scale: the ego
+# view, the view goal head on 60 rooms of grounding examples, its goal fed to every token, token corruption, 400
+# planner steps, the best of 4 plans, up to 16 while the best still violates; about 15 minutes on 2 cores);
+# "demo-plain" is the demo before it (the paper's planner on the corner view, 300 steps); "cpu" is the CPU recipe
+# of experiments/generation/README.md (24 rooms, 240 rooms of grounding examples, 2000 planner steps, the best of
+# 8 plans, up to 32; about 45 minutes); the others are the recipes measured before it, kept so that their rows
+# can be rerun.
+_LEVERS = dict(view="ego", goal_weight=1.0, goal_head="view", goal_input=True, goal_teacher_prob=1.0,
+               goal_every_token=True, token_keep_prob=0.5)  # fmt: skip
 _RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0)
 _GROUND = dict(_RECIPE, goal_head="view", goal_input=True, grounding_rooms=240)
 SIZES = {
-    "demo": DemoConfig(),
-    # from random / true headings: goal accuracy 0.295 / 0.227 and scene violations 0.024 / 0.027 of the frames,
+    # from true / random headings: goal accuracy 0.105 / 0.105 and scene violations 0.004 / 0.010 of the frames,
+    # against 0.000 / 0.053 and 0.145 / 0.134 for "demo-plain" (experiments/generation/README.md)
+    "demo": DemoConfig(**_LEVERS, planner_steps=400, grounding_rooms=60, candidates=4, max_candidates=16),
+    "demo-plain": DemoConfig(),
+    # from random / true headings: goal accuracy 0.295 / 0.273 and scene violations 0.019 / 0.018 of the frames,
     # against 0.114 / 0.091 and 0.078 / 0.090 for "cpu-ground" (experiments/generation/README.md)
-    "cpu": DemoConfig(**_GROUND, goal_teacher_prob=1.0, goal_every_token=True, token_keep_prob=0.5, candidates=8),
+    "cpu": DemoConfig(**dict(_RECIPE, **_LEVERS), grounding_rooms=240, candidates=8, max_candidates=32),
     # the token goal head: goal accuracy 0.159 against 0.114 without it (true headings)
     "cpu-goal": DemoConfig(**_RECIPE),
     # the view goal head, 240 rooms of grounding examples and the goal fed to the decoder as one prefix slot

@@ -14,7 +14,7 @@ For each 80-frame segment:
    them in one batch and keep the one that leaves the walkable floor and enters furniture least (the greedy one
    on ties) and, with ``select="goal"`` and a view goal head, ends nearest the target that head reads off the
    view (:func:`candidate_scores`; the planner's inputs stay the text and the view, the scene's geometry is the
-   user's mesh);
+   user's mesh); with ``max_candidates``, more rounds of them while the best still scores above 0;
 6. continue with the next segment, with a fresh view: its window starts where the last ``overlap`` tokens of
    this one begin and its plan is forced to start with those tokens, so the decoder continues the same body
    motion across the seam (``overlap=0``: a fresh window from the last frame's position and heading only).
@@ -433,6 +433,7 @@ class Generator:
         goal_at: tuple[float, float] | None = None,
         candidates: int = 1,
         select: str = "scene",
+        max_candidates: int | None = None,
     ) -> tuple[GenerationResult, Scene]:
         """Generates ``segments`` segments for ``text`` in ``scene`` (a scene id, a mesh file, or a :class:`Scene`
         already loaded with :func:`load_scene`) from ``start`` = (x, z, heading).
@@ -452,7 +453,10 @@ class Generator:
         evaluation's true-goal oracle). ``candidates`` > 1: each segment plans the greedy sequence and
         ``candidates - 1`` sampled ones (``temperature``, ``top_k``), decodes them in one batch and keeps the best
         by :func:`candidate_scores`: ``select="scene"`` by scene violations alone, ``"goal"`` also by the distance
-        to the goal head's target (or to ``goal_at``)."""
+        to the goal head's target (or to ``goal_at``). ``max_candidates`` (> ``candidates``): while a segment's best
+        plan still scores above 0 (for ``"scene"``: some frame leaves the floor or enters furniture), ``candidates``
+        more sampled plans are drawn, decoded and scored, up to ``max_candidates`` plans in all; the best of all
+        drawn is kept."""
         from scemos_jax.data.planner_data import image_input, pose_channels
         from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
 
@@ -462,6 +466,10 @@ class Generator:
             raise GenerationError(f"segments must be >= 1, got {segments}")
         if candidates < 1 or (candidates > 1 and tokens is not None):
             raise GenerationError(f"candidates must be >= 1 (1 with given tokens), got {candidates}")
+        max_candidates = candidates if max_candidates is None else max_candidates
+        if max_candidates < candidates or (max_candidates > 1 and tokens is not None):
+            raise GenerationError(f"max_candidates must be >= candidates ({candidates}; 1 with given tokens), got "
+                                  f"{max_candidates}")  # fmt: skip
         if select not in SELECTIONS:
             raise GenerationError(f"select must be one of {SELECTIONS}, got {select!r}")
         if refine not in (False, True, "all", "horizontal"):
@@ -504,40 +512,51 @@ class Generator:
             else:
                 w = R.rotate_y(np.array([body_goal[0], 0.0, body_goal[1]], np.float64), h)
                 goals.append((x + w[0], z + w[2]))
-            if tokens is None:
-                seg_key = jax.random.fold_in(key, s)
-                opts = dict(guidance=guidance, top_k=top_k, prefix=prefix, goal=told)
-                idx = self.plan(text_f, image, seg_key, temperature=temperature, greedy=greedy, **opts)
-                if candidates > 1:
-                    more = self.plan(text_f, image, jax.random.fold_in(seg_key, 1), temperature=temperature,
-                                     greedy=False, rows=candidates - 1, **opts)  # fmt: skip
-                    idx = np.concatenate([idx, more])
-            else:
-                idx = np.asarray(tokens, np.int32)[s : s + 1]
+            seg_key = jax.random.fold_in(key, s)
+            opts = dict(guidance=guidance, top_k=top_k, prefix=prefix, goal=told, temperature=temperature)
+            goal_xz = goal_at if goal_at is not None else (None if body_goal is None else goals[-1])
+            goal_xz = goal_xz if select == "goal" else None
             timings["plan"] += time.perf_counter() - t
-            t = time.perf_counter()
-            n = len(idx)
-            st = jnp.asarray([[x, z, h]] * n, jnp.float32)
-            out, _, _ = self._decode(self.tok_state, jnp.asarray(idx, jnp.int32), st, jnp.zeros((n,), jnp.int32),
-                                     context)  # fmt: skip
-            out.block_until_ready()
-            timings["decode"] += time.perf_counter() - t
-            t = time.perf_counter()
-            if refine:
-                out = self._refine(self.ref_state.params, out, refine == "horizontal")
-            raws = np.asarray(denormalize(out, context["norm_mean"], context["norm_std"]))
-            timings["refine"] += time.perf_counter() - t
             start_pose = np.array([x, z, h], np.float32)
-            worlds = [motion.decode_world_positions(r, start_pose) for r in raws]  # [T, J, 3] per candidate
-            best = 0
-            if n > 1:
-                paths = np.stack([w[:, 0, [0, 2]] for w in worlds])
-                goal_xz = goal_at if goal_at is not None else (None if body_goal is None else goals[-1])
-                goal_xz = goal_xz if select == "goal" else None
-                scores = candidate_scores(paths, sc.floor_min, sc.floor_max, *sc.boxes, goal_xz=goal_xz,
-                                          start_xz=(x, z))  # fmt: skip
-                best = int(np.argmin(scores))
-                idx = idx[best : best + 1]
+            plans, raws, worlds, scores = [], [], [], []
+            while True:  # rounds of `candidates` plans, the first led by the greedy one
+                t = time.perf_counter()
+                if tokens is not None:
+                    idx = np.asarray(tokens, np.int32)[s : s + 1]
+                elif not plans:
+                    idx = self.plan(text_f, image, seg_key, greedy=greedy, **opts)
+                    if candidates > 1:
+                        more = self.plan(text_f, image, jax.random.fold_in(seg_key, 1), greedy=False,
+                                         rows=candidates - 1, **opts)  # fmt: skip
+                        idx = np.concatenate([idx, more])
+                else:
+                    idx = self.plan(text_f, image, jax.random.fold_in(seg_key, len(plans) + 1), greedy=False,
+                                    rows=candidates, **opts)  # fmt: skip
+                timings["plan"] += time.perf_counter() - t
+                t = time.perf_counter()
+                n = len(idx)
+                st = jnp.asarray([[x, z, h]] * n, jnp.float32)
+                out, _, _ = self._decode(self.tok_state, jnp.asarray(idx, jnp.int32), st,
+                                         jnp.zeros((n,), jnp.int32), context)  # fmt: skip
+                out.block_until_ready()
+                timings["decode"] += time.perf_counter() - t
+                t = time.perf_counter()
+                if refine:
+                    out = self._refine(self.ref_state.params, out, refine == "horizontal")
+                raw_n = np.asarray(denormalize(out, context["norm_mean"], context["norm_std"]))
+                timings["refine"] += time.perf_counter() - t
+                plans.append(idx)
+                raws += list(raw_n)
+                worlds += [motion.decode_world_positions(r, start_pose) for r in raw_n]  # [T, J, 3] each
+                if max_candidates == 1:
+                    break
+                paths = np.stack([w[:, 0, [0, 2]] for w in worlds[len(scores) :]])
+                scores += list(candidate_scores(paths, sc.floor_min, sc.floor_max, *sc.boxes, goal_xz=goal_xz,
+                                                start_xz=(x, z)))  # fmt: skip
+                if min(scores) <= 0 or len(scores) + candidates > max_candidates:
+                    break
+            best = int(np.argmin(scores)) if scores else 0  # the first lowest: the greedy plan on ties
+            idx = np.concatenate(plans)[best : best + 1]
             raw, pos = raws[best], worlds[best]
             rot = motion.decode_rotations(raw)
             rot[:, 0] = R.yaw_matrix(np.full(len(rot), h, np.float32)) @ rot[:, 0]
@@ -585,7 +604,7 @@ class Generator:
 
 def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guidance=2.0, temperature=1.0,
                   top_k=None, greedy=True, image_encoder=None, text_encoder=None, tokenizer=None,
-                  candidates=1, select="scene") -> int:  # fmt: skip
+                  candidates=1, select="scene", max_candidates=None) -> int:  # fmt: skip
     """What ``scemos generate`` runs; prints the written files and per-stage timings."""
     from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
 
@@ -596,7 +615,7 @@ def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guid
     )
     result, sc = gen.generate(scene, text, start=start, segments=segments, seed=seed, guidance=guidance,
                               temperature=temperature, top_k=top_k, greedy=greedy, candidates=candidates,
-                              select=select)  # fmt: skip
+                              select=select, max_candidates=max_candidates)  # fmt: skip
     files = result.save(out, sc)
     print(f"generated {len(result.positions)} frames for {result.text!r} in {result.scene}")
     for k, v in files.items():

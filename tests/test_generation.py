@@ -106,6 +106,19 @@ def test_candidates_keep_the_plan_that_scores_best(gen, run):
         gen.generate(sc, "walk forward", start=start, candidates=0)
     with pytest.raises(GenerationError, match="select must be one of"):
         gen.generate(sc, "walk forward", start=start, candidates=2, select="nearest")
+    # max_candidates: more rounds of 2 while the best still leaves the floor; never worse, the same when the
+    # first round was clean, reproducible
+    two, _ = gen.generate(sc, "walk forward", start=start, seed=3, allow_inside=True, candidates=2)
+    more, _ = gen.generate(sc, "walk forward", start=start, seed=3, allow_inside=True, candidates=2,
+                           max_candidates=12)  # fmt: skip
+    assert score(more) <= score(two) + 1e-9
+    if score(two) == 0:
+        np.testing.assert_array_equal(more.positions, two.positions)
+    again, _ = gen.generate(sc, "walk forward", start=start, seed=3, allow_inside=True, candidates=2,
+                            max_candidates=12)  # fmt: skip
+    np.testing.assert_array_equal(again.positions, more.positions)
+    with pytest.raises(GenerationError, match="max_candidates must be"):
+        gen.generate(sc, "walk forward", start=start, candidates=4, max_candidates=2)
 
 
 def test_clear_errors(gen, run, tmp_path):
@@ -170,6 +183,7 @@ def test_eval_generation_end_to_end(run, evaluator, tmp_path):
     rec = json.loads(out.read_text())
     assert rec["num_samples"] == 4 and rec["refine"] == "horizontal" and rec["heading"] == "gt"
     assert rec["planner_rooms"] == sum(s.split == "train" for s in run[1].scenes)
+    assert rec["candidates"] == rec["max_candidates"] == 1
     m, gt = rec["metrics"], rec["ground_truth"]
     for key in ("fid", "mm_dist", "pfc", "foot_skating_cm_s", "contact", "goal_accuracy_all", "scene_violations"):
         assert np.isfinite(m[key]) and np.isfinite(gt[key]), key

@@ -51,9 +51,11 @@ def main(argv=None) -> int:
     out = []
     for run, step in points:
         t = time.perf_counter()
-        gen = Generator.load(run) if step is None else Generator(
-            (base.tok_stage, base.tok_state), load_planner(run / "planner", step=step)[:2],
-            (base.ref_stage, base.ref_state), dataset=base.dataset, run=run)  # fmt: skip
+        if step is None:
+            gen = base if run == runs[0] else Generator.load(run)
+        else:
+            gen = Generator((base.tok_stage, base.tok_state), load_planner(run / "planner", step=step)[:2],
+                            (base.ref_stage, base.ref_state), dataset=base.dataset, run=run)  # fmt: skip
         if gen.dataset.root != base.dataset.root:
             p.error(f"{run}: trained on {gen.dataset.root}, not on the first run's {base.dataset.root}")
         rec = evaluate_generation(run, args.evaluator, heading=args.heading, seed=args.seed, generator=gen,

@@ -12,8 +12,10 @@ Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json
 examples and the goal fed to the decoder; ``--oracle-goal``: told the true goal), ``recipe-cpu-oracle-tokens-gt.json``
 (``--oracle-tokens`` on the recipe's world), and
 rewrites the block between ``<!-- tables:start -->`` and ``<!-- tables:end -->`` of
-experiments/generation/README.md and the short summary between ``<!-- generation-summary:start -->`` and
-``<!-- generation-summary:end -->`` of the top-level README.md. ``--check`` exits 1 when a block is not what the
+experiments/generation/README.md, and the short summary between ``<!-- generation-summary:start -->`` and
+``<!-- generation-summary:end -->`` and the whole-demo table between ``<!-- demo-runs:start -->`` and
+``<!-- demo-runs:end -->`` of the top-level README.md (from ``demo-*.json``: a ``scemos demo`` run's
+report.json). ``--check`` exits 1 when a block is not what the
 results give.
 """
 
@@ -31,6 +33,7 @@ from experiments.generation.pipeline import ROWS as PIPELINE_ROWS  # noqa: E402
 
 ROWS = (*PIPELINE_ROWS, "oracle")  # the pipeline's rows, then its true-token ceiling
 START, END = "<!-- tables:start -->", "<!-- tables:end -->"
+SEED0_ROW = "recipe-cpu-every-c5-best8"  # the CPU recipe's seed-0 row as `scemos demo --size cpu --seed 1` ran
 # the CPU recipe's evaluations: (row label, file stem of <stem>-<gt|random>.json)
 RECIPES = (
     ("recipe (goal weight 0)", "recipe-cpu"),
@@ -44,8 +47,9 @@ RECIPES = (
     ("that one told the true goal (diagnostic)", "recipe-cpu-every-oracle-goal"),
     ("+ token corruption (token_keep_prob 0.5)", "recipe-cpu-every-c5"),
     ("that one told the true goal (diagnostic)", "recipe-cpu-every-c5-oracle-goal"),
-    ("+ the best of 8 plans per segment by scene violations: the CPU recipe (`--size cpu`)",
-     "recipe-cpu-every-c5-best8"),
+    ("+ the best of 8 plans per segment by scene violations", SEED0_ROW),
+    ("+ up to 32 plans while the best still violates (`--max-candidates 32`): the CPU recipe (`--size cpu`)",
+     "recipe-cpu-every-c5-best8-max32"),
     ("the CPU recipe's planner trained 3000 steps instead of 2000 (greedy)", "recipe-cpu-every-c5-3k"),
     ("the 3000-step planner, the best of 8 plans by scene violations", "recipe-cpu-every-c5-3k-best8"),
     ("the same, the best of 8 by violations and the goal head's target (`--select goal`)",
@@ -62,6 +66,7 @@ SUMMARY = (
     ("direction cosine (walks)", "direction_cosine", "", max),
 )
 SUMMARY_START, SUMMARY_END = "<!-- generation-summary:start -->", "<!-- generation-summary:end -->"
+DEMO_START, DEMO_END = "<!-- demo-runs:start -->", "<!-- demo-runs:end -->"
 
 
 def _load(path: Path):
@@ -189,6 +194,12 @@ def tables(results: Path) -> str:
                        f"{m['direction_cosine']:.2f} | {m['scene_violations']:.3f} | "
                        f"{m['r_precision']['top1']['mean']:.3f} | {m['fid']:.3f} |")  # fmt: skip
         out.append("")
+    demos = demo_runs(results)
+    if demos:
+        out.append("**Whole `scemos demo` runs** (one command each, world to evaluation; wall time and the evaluation "
+                   "of its report.json, `demo-*.json`; each seed is its own world; the evaluations are of the "
+                   "test split, from true / random start headings):")  # fmt: skip
+        out += ["", demos]
     curves = [_load(p) for p in sorted(results.glob("curve-*.json"))]
     if curves:
         out.append("**Curves** (`curves.py`: one planner run's checkpoints, or planners trained on the first N "
@@ -206,6 +217,44 @@ def tables(results: Path) -> str:
                            + " | ".join("-" if v is None else f"{v:.3f}" for v in cells) + " |")  # fmt: skip
         out.append("")
     return "\n".join(out).rstrip() + "\n"
+
+
+def demo_runs(results: Path) -> str:
+    """The table of whole `scemos demo` runs (their report.json files, ``demo-*.json``), or ""."""
+    demos = [_load(p) for p in sorted(results.glob("demo-*.json"))]
+    if not demos:
+        return ""
+    out = ["| command | wall (min) | planner steps | test annotations (must move) | goal acc. | violations | dir. cos "
+           "| R@1 | FID |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in demos:
+        ev = [r["evaluation"][h]["metrics"] for h in ("gt", "random")]
+        pair = lambda f, key, ev=ev: " / ".join(f.format(_value(m, key)) for m in ev)  # noqa: E731
+        rec = r["evaluation"]["gt"]
+        out.append(f"| {demo_command(r['config'])} | {r['seconds']['total'] / 60:.1f} | {rec['planner_step']} | "
+                   f"{rec['num_samples']} ({ev[0]['goal_samples']}) | {pair('{:.3f}', 'goal_accuracy')} | "
+                   f"{pair('{:.3f}', 'scene_violations')} | {pair('{:.2f}', 'direction_cosine')} | "
+                   f"{pair('{:.3f}', 'r1')} | {pair('{:.3f}', 'fid')} |")  # fmt: skip
+    return "\n".join(out) + "\n"
+
+
+def demo_command(config: dict) -> str:
+    """The `scemos demo` command of a report's config: its --size (and --seed), or the fields that differ from the
+    closest size."""
+    import dataclasses
+
+    from scemos_jax.demo import SIZES, DemoConfig
+
+    # a report written before a field existed ran as that field's default
+    config = {**dataclasses.asdict(DemoConfig()), **config}
+
+    def diff(name):
+        size = dataclasses.asdict(SIZES[name])
+        return {k: v for k, v in config.items() if k != "seed" and size.get(k) != v}
+
+    name = min(SIZES, key=lambda n: len(diff(n)))
+    seed = f" --seed {config['seed']}" if config.get("seed") else ""
+    extra = ", ".join(f"{k}={v}" for k, v in diff(name).items())
+    return f"`scemos demo --size {name}{seed}`" + (f" with {extra}" if extra else "")
 
 
 def _value(m: dict, key: str):
@@ -235,6 +284,21 @@ def summary(results: Path) -> str:
             v, name = better(rows, key=lambda x: x[0]) if rows else (None, "")
             cells.append(f"{fmt(v)} ({name})" if rows else "-")
         out.append(f"| {label} | " + " | ".join(cells) + f" | {target} |")
+    # the CPU recipe per seed, the best of 8 without extra rounds: seed 0 is the recipe world's row, other seeds
+    # their whole `scemos demo --size cpu --seed S` runs (made before --max-candidates: max_candidates=0)
+    runs = [(0, {h: _load(results / f"{SEED0_ROW}-{h}.json") for h in ("gt", "random")})]
+    runs[0][1].update({h: r["metrics"] for h, r in runs[0][1].items() if r})
+    for r in (_load(path) for path in sorted(results.glob("demo-*.json"))):
+        seed = r["config"]["seed"]
+        if seed and demo_command(r["config"]) == f"`scemos demo --size cpu --seed {seed}` with max_candidates=0":
+            runs.append((seed, {h: e["metrics"] for h, e in r["evaluation"].items()}))
+    runs = [(seed, m) for seed, m in runs if all(m.values()) and len(m) == 2]
+    if len(runs) > 1:
+        cell = lambda h: ", ".join(f"{name} " + " / ".join(fmt(_value(m[h], key)) for _, m in runs)  # noqa: E731
+                                   for name, key in (("goal", "goal_accuracy"), ("violations", "scene_violations")))
+        seeds = " / ".join(str(seed) for seed, _ in runs)
+        out.append(f"| the CPU recipe, best of 8 plans without extra rounds, seeds {seeds} (each its own world) "
+                   f"| | | {cell('gt')} | {cell('random')} | |")  # fmt: skip
     for label, recs in (("the planner told the true goal (`--oracle-goal`), range over rows", told),
                         ("decoding the true tokens (the planner's ceiling)", true_tokens)):  # fmt: skip
         if recs:
@@ -265,7 +329,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     stale = False
     for path, start, end, body in ((args.readme, START, END, tables(args.results)),
-                                   (args.top_readme, SUMMARY_START, SUMMARY_END, summary(args.results))):  # fmt: skip
+                                   (args.top_readme, SUMMARY_START, SUMMARY_END, summary(args.results)),
+                                   (args.top_readme, DEMO_START, DEMO_END, demo_runs(args.results))):  # fmt: skip
         text = path.read_text()
         new = _fill(text, start, end, body, path)
         stale |= new != text

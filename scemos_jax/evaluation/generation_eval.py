@@ -46,7 +46,8 @@ distance (m) between where the head puts the target at the first segment's start
 centre, over the annotations with a target (the grounding in the room, from the start the protocol gives).
 ``candidates`` > 1 (``--candidates N``): every segment keeps the best of N plans (the greedy one and N - 1
 sampled ones) by :func:`scemos_jax.generation.candidate_scores`, on scene violations (``select="scene"``) or also
-on the distance to the goal head's target (``"goal"``; with ``oracle_goal`` the true target's).
+on the distance to the goal head's target (``"goal"``; with ``oracle_goal`` the true target's);
+``max_candidates`` (``--max-candidates M``): N more at a time while the best still scores above 0, up to M.
 
 The evaluator must have been trained on the run's dataset (checked by dataset digest). Deterministic for a seed:
 sample choice, random headings, the generation seeds (``seed + k``) and the metrics' pools. Writes the JSON
@@ -258,7 +259,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
                         seed: int = 0, heading: str = "gt", refine: bool | str = "horizontal", guidance: float = 2.0,
                         name: str | None = None, progress: bool = True, generator=None,
                         oracle: bool = False, oracle_goal: bool = False, candidates: int = 1,
-                        select: str = "scene") -> dict:  # fmt: skip
+                        select: str = "scene", max_candidates: int | None = None) -> dict:  # fmt: skip
     """Generates for the split's annotations with the run in ``run`` and scores it (module docstring)."""
     from scemos_jax.generation import Generator
     from scemos_jax.training.evaluator_run import load_evaluator
@@ -281,7 +282,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         result, _ = gen.generate(scenes[s.scene].scene, ds.texts[s.text], start=s.pose, segments=s.segments,
                                  seed=seed + k, guidance=guidance, refine=refine, allow_inside=True,
                                  tokens=toks, goal_at=target if oracle_goal else None,
-                                 candidates=candidates, select=select)  # fmt: skip
+                                 candidates=candidates, select=select, max_candidates=max_candidates)  # fmt: skip
         if target is not None and result.goals is not None and np.isfinite(result.goals[0]).all():
             head_err.append(float(np.linalg.norm(result.goals[0] - target)))
         gen_pos.append(np.asarray(result.positions, np.float64))
@@ -310,6 +311,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "oracle_tokens": bool(oracle),
         "oracle_goal": bool(oracle_goal),
         "candidates": int(candidates),
+        "max_candidates": int(max_candidates or candidates),
         "select": select,
         "guidance": guidance,
         "seed": seed,
@@ -368,12 +370,12 @@ def markdown_rows(record: dict, ground_truth: bool = True) -> str:
 
 def eval_generation_main(run, evaluator, out, *, split="test", samples=None, seed=0, heading="gt", refine="horizontal",
                          guidance=2.0, name=None, progress=True, oracle=False, oracle_goal=False,
-                         candidates=1, select="scene") -> int:  # fmt: skip
+                         candidates=1, select="scene", max_candidates=None) -> int:  # fmt: skip
     """What ``scemos eval generation`` runs: writes ``out`` (JSON) and ``out`` with ``.md`` (the table rows)."""
     record = evaluate_generation(run, evaluator, split=split, samples=samples, seed=seed, heading=heading,
                                  refine=refine, guidance=guidance, name=name, progress=progress,
                                  oracle=oracle, oracle_goal=oracle_goal, candidates=candidates,
-                                 select=select)  # fmt: skip
+                                 select=select, max_candidates=max_candidates)  # fmt: skip
     out = Path(out)
     fileio.write_json(out, record)
     table = markdown_header() + "\n" + markdown_rows(record) + "\n"
