@@ -285,8 +285,8 @@ _LEVERS = dict(view="ego", goal_weight=1.0, goal_head="view", goal_input=True, g
 _RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0)
 _GROUND = dict(_RECIPE, goal_head="view", goal_input=True, grounding_rooms=240)
 SIZES = {
-    # from true / random headings: goal accuracy 0.105 / 0.105 and scene violations 0.004 / 0.010 of the frames,
-    # against 0.000 / 0.053 and 0.145 / 0.134 for "demo-plain" (experiments/generation/README.md)
+    # from true / random headings: goal accuracy 0.105 / 0.105 and scene violations 0.001 / 0.001 of the frames,
+    # against 0.000 / 0.105 and 0.120 / 0.120 for "demo-plain" (experiments/generation/README.md)
     "demo": DemoConfig(**_LEVERS, planner_steps=400, grounding_rooms=60, candidates=4, max_candidates=16),
     "demo-plain": DemoConfig(),
     # from random / true headings: goal accuracy 0.295 / 0.273 and scene violations 0.019 / 0.018 of the frames,

@@ -286,13 +286,13 @@ def summary(results: Path) -> str:
         out.append(f"| {label} | " + " | ".join(cells) + f" | {target} |")
     # the CPU recipe per seed, the best of 8 without extra rounds: seed 0 is the recipe world's row, other seeds
     # their whole `scemos demo --size cpu --seed S` runs (made before --max-candidates: max_candidates=0)
-    runs = [(0, {h: _load(results / f"{SEED0_ROW}-{h}.json") for h in ("gt", "random")})]
-    runs[0][1].update({h: r["metrics"] for h, r in runs[0][1].items() if r})
+    seed0 = {h: _load(results / f"{SEED0_ROW}-{h}.json") for h in ("gt", "random")}
+    runs = [(0, {h: r["metrics"] for h, r in seed0.items() if r})]
     for r in (_load(path) for path in sorted(results.glob("demo-*.json"))):
         seed = r["config"]["seed"]
         if seed and demo_command(r["config"]) == f"`scemos demo --size cpu --seed {seed}` with max_candidates=0":
             runs.append((seed, {h: e["metrics"] for h, e in r["evaluation"].items()}))
-    runs = [(seed, m) for seed, m in runs if all(m.values()) and len(m) == 2]
+    runs = [(seed, m) for seed, m in runs if len(m) == 2]
     if len(runs) > 1:
         cell = lambda h: ", ".join(f"{name} " + " / ".join(fmt(_value(m[h], key)) for _, m in runs)  # noqa: E731
                                    for name, key in (("goal", "goal_accuracy"), ("violations", "scene_violations")))
