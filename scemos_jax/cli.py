@@ -394,8 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", type=Path, default=Path("demo_out"))
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--size", default="demo", choices=tuple(DEMO_SIZES),
-                   help="demo: `make demo` (~15 min); cpu: the CPU recipe (more rooms, ego view, view goal head on "
-                   "grounding examples, best of 8 plans; ~2 h); cpu-goal, cpu-ground: the recipes measured before "
+                   help="demo: `make demo` (~15 min; the recipe's levers on 8 rooms); demo-plain: the demo before it "
+                   "(the paper's planner); cpu: the CPU recipe (24 rooms, ego view, view goal head on grounding "
+                   "examples, best of 8 plans up to 32; ~45 min); cpu-goal, cpu-ground: the recipes measured before "
                    "it (experiments/generation/README.md)")  # fmt: skip
     q.add_argument(
         "--goal-weight",
