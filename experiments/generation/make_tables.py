@@ -237,9 +237,8 @@ def demo_runs(results: Path) -> str:
     return "\n".join(out) + "\n"
 
 
-def demo_command(config: dict) -> str:
-    """The `scemos demo` command of a report's config: its --size (and --seed), or the fields that differ from the
-    closest size."""
+def closest_size(config: dict) -> tuple[str, dict]:
+    """The `scemos demo` size a report's config is closest to, and the fields (seed apart) that differ from it."""
     import dataclasses
 
     from scemos_jax.demo import SIZES, DemoConfig
@@ -252,8 +251,14 @@ def demo_command(config: dict) -> str:
         return {k: v for k, v in config.items() if k != "seed" and size.get(k) != v}
 
     name = min(SIZES, key=lambda n: len(diff(n)))
+    return name, diff(name)
+
+
+def demo_command(config: dict) -> str:
+    """The `scemos demo` command of a report's config: its --size (and --seed), with the fields that differ."""
+    name, diff = closest_size(config)
     seed = f" --seed {config['seed']}" if config.get("seed") else ""
-    extra = ", ".join(f"{k}={v}" for k, v in diff(name).items())
+    extra = ", ".join(f"{k}={v}" for k, v in diff.items())
     return f"`scemos demo --size {name}{seed}`" + (f" with {extra}" if extra else "")
 
 
@@ -284,14 +289,16 @@ def summary(results: Path) -> str:
             v, name = better(rows, key=lambda x: x[0]) if rows else (None, "")
             cells.append(f"{fmt(v)} ({name})" if rows else "-")
         out.append(f"| {label} | " + " | ".join(cells) + f" | {target} |")
-    # the CPU recipe per seed, the best of 8 without extra rounds: seed 0 is the recipe world's row, other seeds
-    # their whole `scemos demo --size cpu --seed S` runs (made before --max-candidates: max_candidates=0)
+    # the CPU recipe per seed: seed 0 is the recipe world's row, other seeds their whole `scemos demo --size cpu
+    # --seed S` runs whose evaluations drew the same candidates as it
     seed0 = {h: _load(results / f"{SEED0_ROW}-{h}.json") for h in ("gt", "random")}
     runs = [(0, {h: r["metrics"] for h, r in seed0.items() if r})]
+    drawn = lambda rec: (rec["candidates"], rec.get("max_candidates", rec["candidates"]))  # noqa: E731
     for r in (_load(path) for path in sorted(results.glob("demo-*.json"))):
-        seed = r["config"]["seed"]
-        if seed and demo_command(r["config"]) == f"`scemos demo --size cpu --seed {seed}` with max_candidates=0":
-            runs.append((seed, {h: e["metrics"] for h, e in r["evaluation"].items()}))
+        name, diff = closest_size(r["config"])
+        same = seed0["gt"] and drawn(r["evaluation"]["gt"]) == drawn(seed0["gt"])
+        if r["config"]["seed"] and name == "cpu" and set(diff) <= {"candidates", "max_candidates"} and same:
+            runs.append((r["config"]["seed"], {h: e["metrics"] for h, e in r["evaluation"].items()}))
     runs = [(seed, m) for seed, m in runs if len(m) == 2]
     if len(runs) > 1:
         cell = lambda h: ", ".join(f"{name} " + " / ".join(fmt(_value(m[h], key)) for _, m in runs)  # noqa: E731
