@@ -8,7 +8,9 @@ K = 1024 codes, 20 tokens, a prefix of 64 text slots of the default MiniLM text 
 patches of the default DINOv2 ViT-S/14 (384-d + 4 pose channels). Random weights and batches (speed does not
 depend on them). The training step is jitted with state donation as the training loop does; planning is
 :func:`scemos_jax.models.planner.generate` of 20 tokens with classifier-free guidance (cond and uncond stacked:
-2 rows), greedy, KV-cached. Each figure is the best of ``--repeats`` timings after a warm-up call; every
+2 rows), greedy, KV-cached, split into conditioning + prefill (a 1-token plan) and the token steps, which are
+set against the memory floor: each step reads all the blocks' weights once, so weight bytes / the measured read
+bandwidth bounds a step from below whatever the kernels. Each figure is the best of ``--repeats`` timings after a warm-up call; every
 configuration runs in the same process, and the ratios are to the first dtype's.
 """
 
@@ -69,18 +71,30 @@ def bench(size: str, dtype: str, steps: int, repeats: int) -> dict:
     one = random_planner_batch(cfg, 1, text_len=cfg.max_text_tokens, seed=1)
     params = holder[0].params
 
-    def plan():
+    def plan(n=20):
         return generate(stage.model, params, one["text_tokens"], one["image"], key, text_mask=one["text_mask"],
-                        num_tokens=20, guidance_scale=2.0).tokens  # fmt: skip
+                        num_tokens=n, guidance_scale=2.0).tokens  # fmt: skip
 
     t = time.perf_counter()
     jax.block_until_ready(plan())
     plan_compile_s = time.perf_counter() - t
+    plan_s, first_s = _best(plan, repeats), _best(lambda: plan(1), repeats)  # 1 token: conditioning + prefill
+    # each token step reads every weight of the blocks and the head once (both CFG rows share the read)
+    step_bytes = sum(x.nbytes for k, v in params.items() if k.startswith("block") or k in ("head", "ln_f")
+                     for x in jax.tree.leaves(v))  # fmt: skip
     return {
         "size": size, "dtype": dtype, "batch": bs, "layers": cfg.num_layers, "width": cfg.width,
         "params": sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params)), "compile_s": compile_s,
-        "step_s": step_s, "plan_s": _best(plan, repeats), "plan_compile_s": plan_compile_s,
+        "step_s": step_s, "plan_s": plan_s, "plan_compile_s": plan_compile_s,
+        "token_s": (plan_s - first_s) / 19, "prefill_s": first_s, "step_bytes": step_bytes,
     }  # fmt: skip
+
+
+def read_bandwidth(nbytes: int = 512 << 20, repeats: int = 5) -> float:
+    """Bytes per second a jitted reduction reads from memory (an array far larger than the caches)."""
+    x = jax.numpy.ones((nbytes // 4,), jax.numpy.float32)
+    total = jax.jit(jax.numpy.sum)
+    return nbytes / _best(lambda: total(x), repeats)
 
 
 def main() -> None:
@@ -93,6 +107,8 @@ def main() -> None:
     dev = jax.devices()[0]
     print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s), jax {jax.__version__}; "
           f"load average {os.getloadavg()[0]:.2f}")  # fmt: skip
+    bw = read_bandwidth()
+    print(f"memory read bandwidth (jitted sum over 512 MiB): {bw / 1e9:.1f} GB/s")
     for size in args.sizes.split(","):
         base = None
         for dtype in args.dtypes.split(","):
@@ -106,6 +122,10 @@ def main() -> None:
                 f"(compile {r['plan_compile_s']:.1f} s) | step {r['step_s'] / base['step_s']:.2f} x, plan "
                 f"{r['plan_s'] / base['plan_s']:.2f} x the first dtype", flush=True,
             )  # fmt: skip
+            print(f"{'':>6} plan = conditioning + prefill {r['prefill_s'] * 1e3:.1f} ms + 19 tokens x "
+                  f"{r['token_s'] * 1e3:.2f} ms; a token step reads {r['step_bytes'] / 1e6:.1f} MB of weights: "
+                  f"{r['step_bytes'] / bw * 1e3:.2f} ms at the read bandwidth, so 20 tokens cannot take less "
+                  f"than {20 * r['step_bytes'] / bw * 1e3:.0f} ms here", flush=True)  # fmt: skip
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

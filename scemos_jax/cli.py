@@ -207,6 +207,10 @@ def cmd_demo(args) -> int:
     cfg = dataclasses.replace(SIZES[args.size], seed=args.seed)
     if args.goal_weight is not None:
         cfg = dataclasses.replace(cfg, goal_weight=args.goal_weight)
+    if args.rooms is not None:
+        if args.rooms < 3:
+            raise SystemExit(f"scemos demo: --rooms must be >= 3 (one room per split), got {args.rooms}")
+        cfg = dataclasses.replace(cfg, num_scenes=args.rooms)
     run_demo(args.out, cfg)
     return 0
 
@@ -404,6 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="weight of the planner's auxiliary goal loss (default: the size's; 0 = the paper's planner)",
     )
+    q.add_argument("--rooms", type=int, default=None,
+                   help="rooms of the synthetic world (default: the size's; 70 / 10 / 20 %% train / val / test)")
     q.set_defaults(func=cmd_demo)
     return p
 

@@ -1,6 +1,7 @@
 """`scemos demo` sizes: every stage config they name builds, from any working directory."""
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 
@@ -24,3 +25,25 @@ def test_demo_sizes_name_configs_that_build(size, tmp_path, monkeypatch):
     assert cfg.goal_head == "token" or cfg.view == "ego"
     assert not cfg.grounding_rooms or cfg.goal_head == "view"
     assert dataclasses.replace(cfg, seed=3).seed == 3
+
+
+def test_demo_rooms_flag_sets_the_world_size(monkeypatch):
+    import scemos_jax.demo as demo
+    from scemos_jax.cli import main
+
+    seen = {}
+    monkeypatch.setattr(demo, "run_demo", lambda out, cfg: seen.update(cfg=cfg))
+    assert main(["demo", "--size", "cpu", "--rooms", "60", "--seed", "2", "--out", "x"]) == 0
+    assert seen["cfg"] == dataclasses.replace(SIZES["cpu"], num_scenes=60, seed=2)
+    with pytest.raises(SystemExit, match="--rooms must be >= 3"):
+        main(["demo", "--rooms", "2"])
+
+
+def test_results_table_names_a_demo_run_by_its_command(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))
+    from experiments.generation.make_tables import demo_command
+
+    cfg = dataclasses.asdict(dataclasses.replace(SIZES["cpu"], num_scenes=60, seed=1))
+    assert demo_command(cfg) == "`scemos demo --size cpu --rooms 60 --seed 1`"
+    cfg = dataclasses.asdict(dataclasses.replace(SIZES["demo"], candidates=8))
+    assert demo_command(cfg) == "`scemos demo --size demo` with candidates=8"

@@ -258,8 +258,9 @@ def demo_command(config: dict) -> str:
     """The `scemos demo` command of a report's config: its --size (and --seed), with the fields that differ."""
     name, diff = closest_size(config)
     seed = f" --seed {config['seed']}" if config.get("seed") else ""
+    rooms = f" --rooms {diff.pop('num_scenes')}" if "num_scenes" in diff else ""
     extra = ", ".join(f"{k}={v}" for k, v in diff.items())
-    return f"`scemos demo --size {name}{seed}`" + (f" with {extra}" if extra else "")
+    return f"`scemos demo --size {name}{rooms}{seed}`" + (f" with {extra}" if extra else "")
 
 
 def _value(m: dict, key: str):
