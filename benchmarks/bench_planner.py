@@ -10,8 +10,8 @@ depend on them). The training step is jitted with state donation as the training
 :func:`scemos_jax.models.planner.generate` of 20 tokens with classifier-free guidance (cond and uncond stacked:
 2 rows), greedy, KV-cached, split into conditioning + prefill (a 1-token plan) and the token steps, which are
 set against the memory floor: each step reads all the blocks' weights once, so weight bytes / the measured read
-bandwidth bounds a step from below whatever the kernels. Each figure is the best of ``--repeats`` timings after a warm-up call; every
-configuration runs in the same process, and the ratios are to the first dtype's.
+bandwidth bounds a step from below whatever the kernels. Each figure is the best of ``--repeats`` timings after a
+warm-up call; every configuration runs in the same process, and the ratios are to the first dtype's.
 """
 
 from __future__ import annotations
