@@ -208,6 +208,35 @@ def make_step(c: TokenizerConfig, optim: OptimConfig, model: MotionTokenizer):
     return step
 
 
+MATMUL_N = 4096
+
+
+def matmul_rate_jax(repeats: int = 5) -> float:
+    """GFLOP/s of a jitted MATMUL_N^2 float32 matmul on JAX's default device (best of ``repeats``)."""
+    a = jax.numpy.ones((MATMUL_N, MATMUL_N), jax.numpy.float32)
+    f = jax.jit(lambda a: a @ a)
+    f(a).block_until_ready()
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f(a).block_until_ready()
+        best = min(best, time.perf_counter() - t)
+    return 2 * MATMUL_N**3 / best / 1e9
+
+
+def matmul_rate_torch(dev, repeats: int = 5) -> float:
+    """GFLOP/s of the same matmul in torch on ``dev``."""
+    a = torch.ones(MATMUL_N, MATMUL_N, device=dev)
+    best = float("inf")
+    for _ in range(repeats + 1):
+        t = time.perf_counter()
+        a @ a
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t)
+    return 2 * MATMUL_N**3 / best / 1e9
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", default="paper", choices=("paper", "cpu", "tiny"))
@@ -257,6 +286,13 @@ def main() -> None:
     print(f"jax:   {r['params']:,} params | compile {r['compile_s']:.1f} s | {jax_s:.3f} s/step ({steps} steps timed) "
           f"| loss {r['loss']:.4f}")  # fmt: skip
     print(f"JAX step is {torch_s / jax_s:.2f}x faster than PyTorch")
+    # the ceiling of that ratio at equal work: the step's FLOPs at the best rate either framework reaches here
+    peak_jax, peak_torch = matmul_rate_jax(), matmul_rate_torch(dev)
+    rate = r["gflops"] / jax_s
+    print(f"the JAX step does {r['gflops']:.0f} GFLOP (XLA cost analysis): {rate:.0f} GFLOP/s, "
+          f"{rate / peak_jax:.0%} of a {MATMUL_N} x {MATMUL_N} float32 matmul's rate here (jax {peak_jax:.0f}, "
+          f"torch {peak_torch:.0f} GFLOP/s); at that matmul rate the step would be "
+          f"{torch_s * peak_jax / r['gflops']:.2f}x faster than PyTorch's", flush=True)  # fmt: skip
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
