@@ -58,6 +58,10 @@ RECIPES = (
      "recipe-cpu-ground-t1-best8goal"),
     ("decoding the true tokens (the tokenizer's ceiling)", "recipe-cpu-oracle-tokens"),
 )
+# the CPU recipe on a larger world: its `scemos demo` report (demo-<BIG_WORLD>.json's evaluations head the table)
+# and the rows evaluated on that run, (row label, file stem)
+BIG_WORLD = "demo-cpu-rooms60"
+BIG_WORLD_ROWS = (("decoding the true tokens (the tokenizer's ceiling)", "recipe60-oracle-tokens"),)
 # the README's summary: (label, metric key, how it is read, better) over the recipe rows that are not diagnostics
 SUMMARY = (
     ("R-precision top-1 (pools of 32)", "r1", ">= 0.5", max),
@@ -127,35 +131,15 @@ def tables(results: Path) -> str:
         out.append("")
     recipes = [(label, [(h, _load(results / f"{stem}-{h}.json")) for h in ("gt", "random")])
                for label, stem in RECIPES]  # fmt: skip
-    recipes = [(label, recs) for label, recs in recipes if any(r for _, r in recs)]
-    if recipes:
-        r0 = next(r for _, recs in recipes for _, r in recs if r)
-        per = [(label, next(r for _, r in recs if r)["planner_step"]) for label, recs in recipes]
-        steps = (f"planner step {per[0][1]} in every row" if len({st for _, st in per}) == 1
-                 else ", ".join(f"{label}: planner step {st}" for label, st in per))  # fmt: skip
-        out.append(f"**The CPU recipe** (`scemos demo --size cpu-goal [--goal-weight W]`, `--size cpu-ground`, "
-                   f"`--size cpu`: their own 24-room world, DINOv2 ViT-S/14 features of the ego view; {steps}; "
-                   f"{r0['num_samples']} test annotations, "
-                   f"{r0['metrics']['goal_samples']} of which must move to their goal):")  # fmt: skip
-        out.append("")
-        out.append(markdown_header())
-        for i, h in enumerate(("gt", "random")):
-            out.append(markdown_row("ground truth", h, r0["ground_truth"]))
-            for label, recs in recipes:
-                if recs[i][1]:
-                    out.append(markdown_row(label, h, recs[i][1]["metrics"]))
-        out.append("")
-        head = [(label, h, r) for label, recs in recipes for h, r in recs
-                if r and r["metrics"].get("goal_head_error_m") is not None and not r.get("oracle_goal")
-                and not r.get("oracle_tokens")]  # fmt: skip
-        if head:
-            out.append("**The view goal head at generation** (m; where it puts the target at the first segment's "
-                       "start against the target's footprint centre, test annotations with a target):")  # fmt: skip
-            out.append("")
-            out.append("| row | starts | goal head error (m) |")
-            out.append("|---|---|---|")
-            out += [f"| {label} | {h} | {r['metrics']['goal_head_error_m']:.2f} |" for label, h, r in head]
-            out.append("")
+    out += _recipe_block(recipes, "`scemos demo --size cpu-goal [--goal-weight W]`, `--size cpu-ground`, "
+                         "`--size cpu`: their own 24-room world")  # fmt: skip
+    big = _load(results / f"{BIG_WORLD}.json")
+    if big:  # the CPU recipe on a larger world: its demo run's evaluations, then the rows evaluated on its run
+        command = demo_command(big["config"])
+        rows = [(f"the CPU recipe ({command})", [(h, big["evaluation"][h]) for h in ("gt", "random")])]
+        rows += [(label, [(h, _load(results / f"{stem}-{h}.json")) for h in ("gt", "random")])
+                 for label, stem in BIG_WORLD_ROWS]  # fmt: skip
+        out += _recipe_block(rows, f"{command}: its own {big['config']['num_scenes']}-room world")
     tf = [_load(p) for p in sorted(results.glob("teacher-forced-*.json"))]
     if tf:
         out.append("**Teacher-forced next-token accuracy** of the planner (`teacher_forced.py`; train rooms against "
@@ -217,6 +201,42 @@ def tables(results: Path) -> str:
                            + " | ".join("-" if v is None else f"{v:.3f}" for v in cells) + " |")  # fmt: skip
         out.append("")
     return "\n".join(out).rstrip() + "\n"
+
+
+def _recipe_block(recipes, world: str) -> list[str]:
+    """The lines of one CPU-recipe table: ``recipes`` is [(row label, [(heading, eval record or None)])]."""
+    from scemos_jax.evaluation.generation_eval import markdown_header, markdown_row
+
+    out = []
+    recipes = [(label, recs) for label, recs in recipes if any(r for _, r in recs)]
+    if recipes:
+        r0 = next(r for _, recs in recipes for _, r in recs if r)
+        per = [(label, next(r for _, r in recs if r)["planner_step"]) for label, recs in recipes]
+        steps = (f"planner step {per[0][1]} in every row" if len({st for _, st in per}) == 1
+                 else ", ".join(f"{label}: planner step {st}" for label, st in per))  # fmt: skip
+        out.append(f"**The CPU recipe** ({world}, DINOv2 ViT-S/14 features of the ego view; {steps}; "
+                   f"{r0['num_samples']} test annotations, "
+                   f"{r0['metrics']['goal_samples']} of which must move to their goal):")  # fmt: skip
+        out.append("")
+        out.append(markdown_header())
+        for i, h in enumerate(("gt", "random")):
+            out.append(markdown_row("ground truth", h, r0["ground_truth"]))
+            for label, recs in recipes:
+                if recs[i][1]:
+                    out.append(markdown_row(label, h, recs[i][1]["metrics"]))
+        out.append("")
+        head = [(label, h, r) for label, recs in recipes for h, r in recs
+                if r and r["metrics"].get("goal_head_error_m") is not None and not r.get("oracle_goal")
+                and not r.get("oracle_tokens")]  # fmt: skip
+        if head:
+            out.append("**The view goal head at generation** (m; where it puts the target at the first segment's "
+                       "start against the target's footprint centre, test annotations with a target):")  # fmt: skip
+            out.append("")
+            out.append("| row | starts | goal head error (m) |")
+            out.append("|---|---|---|")
+            out += [f"| {label} | {h} | {r['metrics']['goal_head_error_m']:.2f} |" for label, h, r in head]
+            out.append("")
+    return out
 
 
 def demo_runs(results: Path) -> str:
