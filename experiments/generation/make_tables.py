@@ -61,7 +61,8 @@ RECIPES = (
 # the CPU recipe on a larger world: its `scemos demo` report (demo-<BIG_WORLD>.json's evaluations head the table)
 # and the rows evaluated on that run, (row label, file stem)
 BIG_WORLD = "demo-cpu-rooms60"
-BIG_WORLD_ROWS = (("decoding the true tokens (the tokenizer's ceiling)", "recipe60-oracle-tokens"),)
+BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
+BIG_WORLD_ROWS = (("decoding the true tokens (the tokenizer's ceiling)", BIG_WORLD_ORACLE),)
 # the README's summary: (label, metric key, how it is read, better) over the recipe rows that are not diagnostics
 SUMMARY = (
     ("R-precision top-1 (pools of 32)", "r1", ">= 0.5", max),
@@ -327,6 +328,18 @@ def summary(results: Path) -> str:
         seeds = " / ".join(str(seed) for seed, _ in runs)
         out.append(f"| the CPU recipe, best of 8 plans without extra rounds, seeds {seeds} (each its own world) "
                    f"| | | {cell('gt')} | {cell('random')} | |")  # fmt: skip
+    big = _load(results / f"{BIG_WORLD}.json")
+    if big:  # the CPU recipe on a larger world: its demo run, and the true tokens decoded on it
+        n, ev = big["config"]["num_scenes"], big["evaluation"]
+        cell = lambda m: ", ".join(f"{name} {fmt(_value(m, key))}" for name, key in  # noqa: E731
+                                   (("goal", "goal_accuracy"), ("violations", "scene_violations"), ("R@1", "r1")))
+        out.append(f"| the CPU recipe on a {n}-room world ({demo_command(big['config'])}; "
+                   f"{ev['gt']['metrics']['goal_samples']} annotations must move) | | | {cell(ev['gt']['metrics'])} "
+                   f"| {cell(ev['random']['metrics'])} | |")  # fmt: skip
+        oracle = _load(results / f"{BIG_WORLD_ORACLE}-gt.json")
+        if oracle:
+            out.append(f"| its true tokens decoded (the planner's ceiling on that world) | | | "
+                       f"{cell(oracle['metrics'])} | | |")  # fmt: skip
     for label, recs in (("the planner told the true goal (`--oracle-goal`), range over rows", told),
                         ("decoding the true tokens (the planner's ceiling)", true_tokens)):  # fmt: skip
         if recs:
