@@ -136,6 +136,17 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         ds = load_dataset(data)
         _log(f"using the existing world at {data}")
     except DatasetError:
+        ds = None
+    if ds is not None:
+        # a run resumes its own world only: another size or seed would mix its stages with a different world's
+        built = (len(ds.scenes), ds.info.get("world", {}).get("sequences_per_scene"), ds.info.get("seed"))
+        if built != (cfg.num_scenes, cfg.sequences_per_scene, cfg.seed):
+            raise RuntimeError(
+                f"{data}: an existing world of {built[0]} rooms x {built[1]} sequences (seed {built[2]}), but this "
+                f"demo asks for {cfg.num_scenes} x {cfg.sequences_per_scene} (seed {cfg.seed}); pass another --out "
+                f"or remove {out}"
+            )
+    else:
         _log(f"1/6 building the synthetic world ({cfg.num_scenes} scenes x {cfg.sequences_per_scene} sequences)")
         world = WorldConfig(num_scenes=cfg.num_scenes, sequences_per_scene=cfg.sequences_per_scene)
         ds = timed("world", lambda: build_world(data, world, seed=cfg.seed, overwrite=True))

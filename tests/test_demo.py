@@ -47,3 +47,14 @@ def test_results_table_names_a_demo_run_by_its_command(monkeypatch):
     assert demo_command(cfg) == "`scemos demo --size cpu --rooms 60 --seed 1`"
     cfg = dataclasses.asdict(dataclasses.replace(SIZES["demo"], candidates=8))
     assert demo_command(cfg) == "`scemos demo --size demo` with candidates=8"
+
+
+def test_demo_refuses_to_resume_another_world(tmp_path):
+    from scemos_jax.demo import DemoConfig, run_demo
+    from scemos_jax.synth.world import WorldConfig, build_world
+
+    build_world(tmp_path / "world", WorldConfig(num_scenes=3, sequences_per_scene=1), seed=0, progress=False)
+    for cfg in (DemoConfig(num_scenes=4, sequences_per_scene=1), DemoConfig(num_scenes=3, sequences_per_scene=1,
+                                                                             seed=1)):  # fmt: skip
+        with pytest.raises(RuntimeError, match="an existing world of 3 rooms x 1 sequences"):
+            run_demo(tmp_path, cfg)
