@@ -62,7 +62,11 @@ RECIPES = (
 # and the rows evaluated on that run, (row label, file stem)
 BIG_WORLD = "demo-cpu-rooms60"
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
-BIG_WORLD_ROWS = (("decoding the true tokens (the tokenizer's ceiling)", BIG_WORLD_ORACLE),)
+BIG_WORLD_ROWS = (
+    ("the same run, the best of 8 up to 32 by violations and the goal head's target (`--select goal`)",
+     "recipe60-select-goal"),
+    ("decoding the true tokens (the tokenizer's ceiling)", BIG_WORLD_ORACLE),
+)
 # the README's summary: (label, metric key, how it is read, better) over the recipe rows that are not diagnostics
 SUMMARY = (
     ("R-precision top-1 (pools of 32)", "r1", ">= 0.5", max),
@@ -336,12 +340,17 @@ def summary(results: Path) -> str:
         out.append(f"| the CPU recipe on a {n}-room world ({demo_command(big['config'])}; "
                    f"{ev['gt']['metrics']['goal_samples']} annotations must move) | | | {cell(ev['gt']['metrics'])} "
                    f"| {cell(ev['random']['metrics'])} | |")  # fmt: skip
+        for label, stem in BIG_WORLD_ROWS:
+            recs = {h: _load(results / f"{stem}-{h}.json") for h in ("gt", "random")}
+            if stem != BIG_WORLD_ORACLE and any(recs.values()):
+                cells = " | ".join(cell(r["metrics"]) if r else "-" for r in recs.values())
+                out.append(f"| {label} | | | {cells} | |")
         oracle = _load(results / f"{BIG_WORLD_ORACLE}-gt.json")
         if oracle:
             out.append(f"| its true tokens decoded (the planner's ceiling on that world) | | | "
                        f"{cell(oracle['metrics'])} | | |")  # fmt: skip
-    for label, recs in (("the planner told the true goal (`--oracle-goal`), range over rows", told),
-                        ("decoding the true tokens (the planner's ceiling)", true_tokens)):  # fmt: skip
+    for label, recs in (("the planner told the true goal (`--oracle-goal`), 24-room world, range over rows", told),
+                        ("decoding the true tokens, 24-room world (the planner's ceiling)", true_tokens)):  # fmt: skip
         if recs:
             def span(k, recs=recs):
                 lo, hi = min(m[k] for _, m in recs), max(m[k] for _, m in recs)
