@@ -141,7 +141,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         # a run resumes its own world only: another size or seed would mix its stages with a different world's
         built = (len(ds.scenes), ds.info.get("world", {}).get("sequences_per_scene"), ds.info.get("seed"))
         if built != (cfg.num_scenes, cfg.sequences_per_scene, cfg.seed):
-            raise RuntimeError(
+            raise FileExistsError(
                 f"{data}: an existing world of {built[0]} rooms x {built[1]} sequences (seed {built[2]}), but this "
                 f"demo asks for {cfg.num_scenes} x {cfg.sequences_per_scene} (seed {cfg.seed}); pass another --out "
                 f"or remove {out}"

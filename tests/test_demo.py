@@ -56,5 +56,5 @@ def test_demo_refuses_to_resume_another_world(tmp_path):
     build_world(tmp_path / "world", WorldConfig(num_scenes=3, sequences_per_scene=1), seed=0, progress=False)
     for cfg in (DemoConfig(num_scenes=4, sequences_per_scene=1), DemoConfig(num_scenes=3, sequences_per_scene=1,
                                                                              seed=1)):  # fmt: skip
-        with pytest.raises(RuntimeError, match="an existing world of 3 rooms x 1 sequences"):
+        with pytest.raises(FileExistsError, match="an existing world of 3 rooms x 1 sequences"):
             run_demo(tmp_path, cfg)
