@@ -335,20 +335,20 @@ def summary(results: Path) -> str:
     big = _load(results / f"{BIG_WORLD}.json")
     if big:  # the CPU recipe on a larger world: its demo run, and the true tokens decoded on it
         n, ev = big["config"]["num_scenes"], big["evaluation"]
-        cell = lambda m: ", ".join(f"{name} {fmt(_value(m, key))}" for name, key in  # noqa: E731
+        metrics_cell = lambda m: ", ".join(f"{name} {fmt(_value(m, key))}" for name, key in  # noqa: E731
                                    (("goal", "goal_accuracy"), ("violations", "scene_violations"), ("R@1", "r1")))
         out.append(f"| the CPU recipe on a {n}-room world ({demo_command(big['config'])}; "
-                   f"{ev['gt']['metrics']['goal_samples']} annotations must move) | | | {cell(ev['gt']['metrics'])} "
-                   f"| {cell(ev['random']['metrics'])} | |")  # fmt: skip
+                   f"{ev['gt']['metrics']['goal_samples']} annotations must move) | | | "
+                   f"{metrics_cell(ev['gt']['metrics'])} | {metrics_cell(ev['random']['metrics'])} | |")  # fmt: skip
         for label, stem in BIG_WORLD_ROWS:
             recs = {h: _load(results / f"{stem}-{h}.json") for h in ("gt", "random")}
             if stem != BIG_WORLD_ORACLE and any(recs.values()):
-                cells = " | ".join(cell(r["metrics"]) if r else "-" for r in recs.values())
+                cells = " | ".join(metrics_cell(r["metrics"]) if r else "-" for r in recs.values())
                 out.append(f"| {label} | | | {cells} | |")
         oracle = _load(results / f"{BIG_WORLD_ORACLE}-gt.json")
         if oracle:
             out.append(f"| its true tokens decoded (the planner's ceiling on that world) | | | "
-                       f"{cell(oracle['metrics'])} | | |")  # fmt: skip
+                       f"{metrics_cell(oracle['metrics'])} | | |")  # fmt: skip
     for label, recs in (("the planner told the true goal (`--oracle-goal`), 24-room world, range over rows", told),
                         ("decoding the true tokens, 24-room world (the planner's ceiling)", true_tokens)):  # fmt: skip
         if recs:
