@@ -134,7 +134,6 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     data = out / "world"
     try:
         ds = load_dataset(data)
-        _log(f"using the existing world at {data}")
     except DatasetError:
         ds = None
     if ds is not None:
@@ -146,6 +145,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
                 f"demo asks for {cfg.num_scenes} x {cfg.sequences_per_scene} (seed {cfg.seed}); pass another --out "
                 f"or remove {out}"
             )
+        _log(f"using the existing world at {data}")
     else:
         _log(f"1/6 building the synthetic world ({cfg.num_scenes} scenes x {cfg.sequences_per_scene} sequences)")
         world = WorldConfig(num_scenes=cfg.num_scenes, sequences_per_scene=cfg.sequences_per_scene)

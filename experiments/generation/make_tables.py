@@ -82,6 +82,11 @@ def _load(path: Path):
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def _evals(results: Path, stem: str) -> dict:
+    """A row's evaluations from true and random headings, ``{"gt": record or None, "random": ...}``."""
+    return {h: _load(results / f"{stem}-{h}.json") for h in ("gt", "random")}
+
+
 def tables(results: Path) -> str:
     from scemos_jax.evaluation.generation_eval import markdown_header, markdown_row
 
@@ -134,16 +139,14 @@ def tables(results: Path) -> str:
                        f"{m['penetration_mean_mm']:.2f} | {m['penetration_max_mm']:.1f} | {m['codebook_usage']:.3f} | "
                        f"{r['step']} |")  # fmt: skip
         out.append("")
-    recipes = [(label, [(h, _load(results / f"{stem}-{h}.json")) for h in ("gt", "random")])
-               for label, stem in RECIPES]  # fmt: skip
+    recipes = [(label, list(_evals(results, stem).items())) for label, stem in RECIPES]
     out += _recipe_block(recipes, "`scemos demo --size cpu-goal [--goal-weight W]`, `--size cpu-ground`, "
                          "`--size cpu`: their own 24-room world")  # fmt: skip
     big = _load(results / f"{BIG_WORLD}.json")
     if big:  # the CPU recipe on a larger world: its demo run's evaluations, then the rows evaluated on its run
         command = demo_command(big["config"])
         rows = [(f"the CPU recipe ({command})", [(h, big["evaluation"][h]) for h in ("gt", "random")])]
-        rows += [(label, [(h, _load(results / f"{stem}-{h}.json")) for h in ("gt", "random")])
-                 for label, stem in BIG_WORLD_ROWS]  # fmt: skip
+        rows += [(label, list(_evals(results, stem).items())) for label, stem in BIG_WORLD_ROWS]
         out += _recipe_block(rows, f"{command}: its own {big['config']['num_scenes']}-room world")
     tf = [_load(p) for p in sorted(results.glob("teacher-forced-*.json"))]
     if tf:
@@ -295,7 +298,7 @@ def _value(m: dict, key: str):
 def summary(results: Path) -> str:
     """The top-level README's short table: the 16-room world's ground truth and ours row, and the best CPU recipe
     row per metric and protocol (diagnostic rows apart: told the true goal, decoding the true tokens)."""
-    ours = {h: _load(results / f"ours-{h}.json") for h in ("gt", "random")}
+    ours = _evals(results, "ours")
     recipes = [(label, h, _load(results / f"{stem}-{h}.json")) for label, stem in RECIPES for h in ("gt", "random")]
     recipes = [(label, h, r) for label, h, r in recipes if r]
     plain = [(label, h, r) for label, h, r in recipes if not r.get("oracle_goal") and not r.get("oracle_tokens")]
@@ -317,7 +320,7 @@ def summary(results: Path) -> str:
         out.append(f"| {label} | " + " | ".join(cells) + f" | {target} |")
     # the CPU recipe per seed: seed 0 is the recipe world's row, other seeds their whole `scemos demo --size cpu
     # --seed S` runs whose evaluations drew the same candidates as it
-    seed0 = {h: _load(results / f"{SEED0_ROW}-{h}.json") for h in ("gt", "random")}
+    seed0 = _evals(results, SEED0_ROW)
     runs = [(0, {h: r["metrics"] for h, r in seed0.items() if r})]
     drawn = lambda rec: (rec["candidates"], rec.get("max_candidates", rec["candidates"]))  # noqa: E731
     for r in (_load(path) for path in sorted(results.glob("demo-*.json"))):
@@ -341,11 +344,11 @@ def summary(results: Path) -> str:
                    f"{ev['gt']['metrics']['goal_samples']} annotations must move) | | | "
                    f"{metrics_cell(ev['gt']['metrics'])} | {metrics_cell(ev['random']['metrics'])} | |")  # fmt: skip
         for label, stem in BIG_WORLD_ROWS:
-            recs = {h: _load(results / f"{stem}-{h}.json") for h in ("gt", "random")}
+            recs = _evals(results, stem)
             if stem != BIG_WORLD_ORACLE and any(recs.values()):
                 cells = " | ".join(metrics_cell(r["metrics"]) if r else "-" for r in recs.values())
                 out.append(f"| {label} | | | {cells} | |")
-        oracle = _load(results / f"{BIG_WORLD_ORACLE}-gt.json")
+        oracle = _evals(results, BIG_WORLD_ORACLE)["gt"]
         if oracle:
             out.append(f"| its true tokens decoded (the planner's ceiling on that world) | | | "
                        f"{metrics_cell(oracle['metrics'])} | | |")  # fmt: skip
