@@ -161,6 +161,15 @@ def cmd_train(args) -> int:
     return status
 
 
+def cmd_tune_goal_head(args) -> int:
+    from scemos_jax.training.goal_tune import GoalTuneConfig, tune_goal_head
+
+    fields = ("steps", "batch_size", "lr", "val_fraction", "eval_every", "seed")
+    cfg = GoalTuneConfig(**{k: getattr(args, k) for k in fields if hasattr(args, k)})
+    tune_goal_head(args.workdir, args.grounding, cfg, progress=not args.no_progress)
+    return 0
+
+
 def cmd_eval(args) -> int:
     fn = _resolve(EVAL_STAGES[args.stage])
     extra = {}
@@ -326,6 +335,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="shard parameters and optimiser state over M devices (a (data, model) mesh; 1: "
                    "replicate them)")  # fmt: skip
     q.set_defaults(func=cmd_train, accepts_overrides=True)
+
+    tune = sub.add_parser("tune", help="train on one part of a trained stage").add_subparsers(
+        dest="tune_command", required=True
+    )
+    q = tune.add_parser(
+        "goal-head",
+        help="train a planner's view goal head alone on grounding examples (saved as its next checkpoint)",
+        description="Trains the view goal head of a `scemos train planner` run alone (the rest frozen) on the "
+        "examples of `scemos data grounding` files, keeps the parameters with the lowest error on the held-out "
+        "rooms and saves them as the run's next checkpoint (scemos_jax/training/goal_tune.py).",
+    )
+    q.add_argument("--workdir", type=Path, required=True, help="the planner run (RUN/planner)")
+    q.add_argument("--grounding", type=Path, nargs="+", default=None,
+                   help="grounding files drawn with different --seed (default: the run's data.grounding)")  # fmt: skip
+    # omitted: GoalTuneConfig's defaults (3000 steps of 128 examples, AdamW 1e-3, 10 % of the rooms held out)
+    tune_flags = (("--steps", int, None), ("--batch-size", int, None), ("--lr", float, None),
+                  ("--val-fraction", float, "of the rooms, held out (the last ones)"),
+                  ("--eval-every", int, "steps between held-out evaluations"), ("--seed", int, None))  # fmt: skip
+    for flag, kind, what in tune_flags:
+        q.add_argument(flag, type=kind, default=argparse.SUPPRESS, help=what)
+    q.add_argument("--no-progress", action="store_true")
+    q.set_defaults(func=cmd_tune_goal_head)
 
     ev = sub.add_parser("eval", help="evaluate a trained stage, or generated motion, on a split").add_subparsers(
         dest="stage", required=True

@@ -50,9 +50,14 @@ class DemoConfig:
     token_keep_prob: float = 1.0  # PlannerConfig.token_keep_prob: input codes kept in training (1: no corruption)
     candidates: int = 1  # plans per segment at generation, the best kept (Generator.generate)
     max_candidates: int = 0  # more rounds of `candidates` plans while the best violates, up to this many (0: none)
+    select: str = "scene"  # what picks the best plan: "scene" violations, or "goal" also the goal head's target
     # grounding examples for the view goal head (scemos data grounding): rooms x views per room (0: none)
     grounding_rooms: int = 0
     grounding_views: int = 10
+    # after the planner, its view goal head trained alone on the grounding examples plus this many more rooms
+    # (drawn with seed + 1) for goal_tune_steps steps (scemos tune goal-head; 0 steps: not)
+    goal_tune_steps: int = 0
+    goal_tune_rooms: int = 0
     eval_samples: int = 0  # test annotations scored by the generation evaluation (0: all)
     prompts: int = 3
 
@@ -107,6 +112,14 @@ def _distance_to_object(meta, name: str, xz) -> float:
     return float(np.linalg.norm(d))
 
 
+def _is_current(path: Path, want: dict) -> bool:
+    """Whether the evaluation record ``path`` exists and has every ``want`` field's value."""
+    if not path.exists():
+        return False
+    rec = json.loads(path.read_text())
+    return all(rec.get(k) == v for k, v in want.items())
+
+
 def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     from scemos_jax import viz
     from scemos_jax.data.format import DatasetError, load_dataset, summary_text
@@ -123,6 +136,10 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     report: dict = {"config": dataclasses.asdict(cfg), "seconds": {}}
+    if (out / "report.json").exists():  # a resumed run: the earlier invocations' settings and times stay on record
+        prev = json.loads((out / "report.json").read_text())
+        report["previous_runs"] = [*prev.get("previous_runs", []), {"config": prev["config"],
+                                                                    "seconds": prev["seconds"]}]  # fmt: skip
 
     def timed(name, fn):
         t = time.perf_counter()
@@ -175,6 +192,15 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
             timed("grounding", lambda: grounding.write(ground, cfg.grounding_rooms, cfg.grounding_views,
                                                        image_encoder=image_encoder, seed=cfg.seed))  # fmt: skip
         goal.append(f"--config.data.grounding={ground.resolve()}")
+        tune_files = [ground]
+        if cfg.goal_tune_steps and cfg.goal_tune_rooms:
+            more = out / "grounding_tune.npz"
+            if not more.exists():
+                _log(f"2/6 drawing more grounding examples for the goal head ({cfg.goal_tune_rooms} rooms x "
+                     f"{cfg.grounding_views} ego views)")  # fmt: skip
+                timed("grounding_tune", lambda: grounding.write(
+                    more, cfg.goal_tune_rooms, cfg.grounding_views, image_encoder=image_encoder, seed=cfg.seed + 1))
+            tune_files.append(more)
 
     # 3-4. the three stages
     run = out / "run"
@@ -196,6 +222,14 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         if status != 0:
             raise RuntimeError(f"training the {name} stopped with status {status}; run the demo again to continue")
         report[f"{name}_final_metrics"] = _last_metrics(run / name)
+        if name == "planner" and cfg.goal_tune_steps and cfg.grounding_rooms:
+            from scemos_jax.training.goal_tune import GoalTuneConfig, tune_goal_head
+
+            _log(f"4/6 training the planner's goal head alone ({cfg.goal_tune_steps} steps, "
+                 f"{cfg.grounding_rooms + cfg.goal_tune_rooms} rooms of grounding examples)")  # fmt: skip
+            rec = timed("tune_goal_head", lambda: tune_goal_head(
+                run / "planner", tune_files, GoalTuneConfig(steps=cfg.goal_tune_steps, seed=cfg.seed)))  # fmt: skip
+            report["goal_tune"] = {k: v for k, v in rec.items() if k != "curve"}
         if name == "tokenizer":
             if not eval_path(run / name, "test").exists():
                 timed("eval_tokenizer", lambda: eval_tokenizer_main(run / "tokenizer", "test"))
@@ -214,12 +248,18 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         raise RuntimeError(f"training the evaluator stopped with status {status}; run the demo again to continue")
     report["evaluator_test"] = timed("eval_evaluator", lambda: evaluate_evaluator(ev_dir, "test", progress=False))
     report["evaluation"] = {}
+    from scemos_jax.training.restore import resolve_step
+
+    # an evaluation of an earlier planner checkpoint (e.g. before its goal head was tuned) or with other
+    # generation settings is redone
+    want = {"planner_step": resolve_step(run / "planner", "planner"), "candidates": cfg.candidates,
+            "max_candidates": cfg.max_candidates or None, "select": cfg.select}  # fmt: skip
     for heading in ("gt", "random"):
         path = out / "eval" / f"{heading}.json"
-        if not path.exists():
+        if not _is_current(path, want):
             rec = timed(f"eval_generation_{heading}", lambda h=heading: evaluate_generation(
                 run, ev_dir, samples=cfg.eval_samples or None, seed=cfg.seed, heading=h, name="demo",
-                candidates=cfg.candidates, max_candidates=cfg.max_candidates or None))  # fmt: skip
+                candidates=cfg.candidates, max_candidates=cfg.max_candidates or None, select=cfg.select))  # fmt: skip
             write_json(path, rec)
         report["evaluation"][heading] = json.loads(path.read_text())
         m = report["evaluation"][heading]["metrics"]
@@ -237,7 +277,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     for k, (prompt, obj) in enumerate(_prompts(ds, test_scene, rng, cfg.prompts)):
         t = time.perf_counter()
         result, sc = gen.generate(test_scene, prompt, segments=2, seed=cfg.seed + k, candidates=cfg.candidates,
-                                  max_candidates=cfg.max_candidates or None)  # fmt: skip
+                                  max_candidates=cfg.max_candidates or None, select=cfg.select)  # fmt: skip
         files = result.save(out / "generated" / f"{k}", sc)
         end = result.positions[-1, 0, [0, 2]]
         start = result.positions[0, 0, [0, 2]]
@@ -263,6 +303,15 @@ def _markdown(r: dict) -> str:
         m = r.get(f"{name}_final_metrics", {})
         shown = {k.removeprefix("train/"): v for k, v in m.items() if k == "step" or k.startswith("train/")}
         lines += ["", f"{name} at the end of training: " + ", ".join(f"{k} {v}" for k, v in shown.items())]
+    gt = r.get("goal_tune")
+    if gt:
+        b, a = gt["before"], gt["after"]
+        win = (f", on the val windows {b['windows']['mean_m']:.2f} -> {a['windows']['mean_m']:.2f} m"
+               if b["windows"] else "")  # fmt: skip
+        lines += ["", f"planner's goal head trained alone (scemos tune goal-head, {gt['config']['steps']} steps on "
+                      f"{gt['rooms']['train']} grounding rooms and the training windows): error on "
+                      f"{gt['rooms']['held_out']} held-out grounding rooms {b['grounding']['mean_m']:.2f} -> "
+                      f"{a['grounding']['mean_m']:.2f} m{win}"]  # fmt: skip
     t = r.get("tokenizer_test", {}).get("metrics", {})
     if t:
         lines += ["", "tokenizer on the test split: " + ", ".join(f"{k} {v:.3f}" for k, v in t.items())]
@@ -302,7 +351,8 @@ SIZES = {
     "demo-plain": DemoConfig(),
     # from random / true headings: goal accuracy 0.295 / 0.273 and scene violations 0.019 / 0.018 of the frames,
     # against 0.114 / 0.091 and 0.078 / 0.090 for "cpu-ground" (experiments/generation/README.md)
-    "cpu": DemoConfig(**dict(_RECIPE, **_LEVERS), grounding_rooms=240, candidates=8, max_candidates=32),
+    "cpu": DemoConfig(**dict(_RECIPE, **_LEVERS), grounding_rooms=240, candidates=8, max_candidates=32,
+                      goal_tune_steps=3000, goal_tune_rooms=480, select="goal"),
     # the token goal head: goal accuracy 0.159 against 0.114 without it (true headings)
     "cpu-goal": DemoConfig(**_RECIPE),
     # the view goal head, 240 rooms of grounding examples and the goal fed to the decoder as one prefix slot

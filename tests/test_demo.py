@@ -7,6 +7,7 @@ import pytest
 
 from scemos_jax.config import load_config
 from scemos_jax.demo import PLANNER_FIELDS, SIZES, _exp
+from scemos_jax.generation import SELECTIONS
 from scemos_jax.models.planner import PlannerConfig
 from scemos_jax.scene.bev import VIEWS
 
@@ -24,6 +25,9 @@ def test_demo_sizes_name_configs_that_build(size, tmp_path, monkeypatch):
     assert cfg.candidates >= 1
     assert cfg.goal_head == "token" or cfg.view == "ego"
     assert not cfg.grounding_rooms or cfg.goal_head == "view"
+    # the goal head is tuned on the grounding rooms (and more), and the goal selection needs a view goal head
+    assert not cfg.goal_tune_steps or cfg.grounding_rooms
+    assert cfg.select in SELECTIONS and (cfg.select == "scene" or cfg.goal_head == "view")
     assert dataclasses.replace(cfg, seed=3).seed == 3
 
 
@@ -58,3 +62,20 @@ def test_demo_refuses_to_resume_another_world(tmp_path):
                                                                              seed=1)):  # fmt: skip
         with pytest.raises(FileExistsError, match="an existing world of 3 rooms x 1 sequences"):
             run_demo(tmp_path, cfg)
+
+
+def test_demo_redoes_an_evaluation_of_another_planner_step_or_selection(tmp_path):
+    """A resumed demo keeps an evaluation only when it scored the planner's latest checkpoint with the size's
+    candidates and selection (a tuned goal head is a new checkpoint)."""
+    import json
+
+    from scemos_jax.demo import _is_current
+
+    path = tmp_path / "gt.json"
+    want = {"planner_step": 2001, "candidates": 8, "max_candidates": 32, "select": "goal"}
+    assert not _is_current(path, want)
+    path.write_text(json.dumps({**want, "metrics": {}}))
+    assert _is_current(path, want)
+    for k, v in (("planner_step", 2000), ("select", "scene"), ("max_candidates", None)):
+        path.write_text(json.dumps({**want, k: v}))
+        assert not _is_current(path, want), k

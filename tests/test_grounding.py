@@ -2,6 +2,8 @@
 contents (goals in the body frame of the view's pose), its checks, the loader's draws (reproducible from the
 position, split over processes) and a tiny planner run with goal_head="view", goal_input and data.grounding."""
 
+import json
+
 import numpy as np
 import pytest
 from test_planner_run import BATCH, PLANNER_CFG, ROOT, TOKENIZER_CFG
@@ -189,3 +191,73 @@ def test_cli_writes_a_grounding_file(tmp_path, capsys):
     g = grounding.GroundingSet(out)
     assert len(g.features) == 2 and g.view_room.tolist() == [0, 1] and len(g) >= 2
     assert f"{len(g)} examples, 2 ego views of 2 rooms" in capsys.readouterr().out
+
+
+def test_joined_grounding_files_number_rooms_apart(world, tmp_path):
+    a = grounding.GroundingSet(world["path"])
+    other = grounding.write(tmp_path / "seed1.npz", 2, 2, image_encoder=world["enc"], render_opts=RENDER, seed=1,
+                            progress=False)  # fmt: skip
+    b = grounding.GroundingSet(other)
+    j = grounding.load_grounding(f"{world['path']},{other}")
+    assert len(j) == len(a) + len(b) and len(j.features) == len(a.features) + len(b.features)
+    assert j.room.tolist() == a.room.tolist() + (b.room + 3).tolist()
+    for part, rows in ((a, np.arange(len(a))), (b, np.arange(len(b)) + len(a))):
+        k = rows - rows[0]
+        np.testing.assert_array_equal(j.features[j.view[rows]], part.features[part.view[k]])
+        np.testing.assert_array_equal(j.goal[rows], part.goal[k])
+        assert [j.texts[t] for t in j.text[rows]] == [part.texts[t] for t in part.text[k]]
+    assert grounding.load_grounding([world["path"]]).path == a.path  # one file: itself
+    with pytest.raises(ValueError, match="drawn with seed 0"):
+        grounding.load_grounding([world["path"], world["path"]])
+    px224 = grounding.write(tmp_path / "px224.npz", 1, 1, image_encoder=world["enc"], seed=2, progress=False)
+    with pytest.raises(ValueError, match=r"px224\.npz: encoded with .* must share both"):
+        grounding.load_grounding([world["path"], px224])
+
+
+def test_tune_goal_head_trains_the_head_alone_and_saves_the_next_checkpoint(world, ground_run, tmp_path):
+    """`scemos tune goal-head`: only params["grounding"] change; the result is checkpoint latest + 1, whose
+    held-out error is the record's; a second run is a no-op; a file of other render settings is refused."""
+    import shutil
+
+    import jax
+
+    from scemos_jax.cli import main
+    from scemos_jax.features.encoders import make_text_encoder
+    from scemos_jax.training import goal_tune
+    from scemos_jax.training.restore import checkpoint_steps
+
+    run = tmp_path / "planner"
+    shutil.copytree(ground_run / "planner", run)
+    extra = grounding.write(tmp_path / "seed1.npz", 2, 2, image_encoder=world["enc"], render_opts=RENDER, seed=1,
+                            progress=False)  # fmt: skip
+    _, state0, _ = load_planner(run)
+    steps0 = checkpoint_steps(run)
+    with persistent_compile_cache(world["base"] / "jax_cache"):
+        assert main(["tune", "goal-head", "--workdir", str(run), "--grounding", str(world["path"]), str(extra),
+                     "--steps", "6", "--eval-every", "3", "--val-fraction", "0.4", "--no-progress"]) == 0  # fmt: skip
+    assert checkpoint_steps(run)[-1] == steps0[-1] + 1 and steps0[-1] in checkpoint_steps(run)
+    rec = json.loads((run / goal_tune.RESULT_FILE).read_text())
+    assert rec["rooms"] == {"train": 3, "held_out": 2} and rec["planner_step"] == steps0[-1]
+    assert rec["config"]["steps"] == 6 and [c["step"] for c in rec["curve"]] == [0, 3, 6]
+    assert rec["after"]["score_m"] <= rec["before"]["score_m"] == rec["curve"][0]["score_m"]
+    for b in (rec["before"], rec["after"]):  # the score: the mean of the held-out grounding and val-window errors
+        parts = [x["mean_m"] for x in (b["grounding"], b["windows"]) if x]
+        assert b["score_m"] == pytest.approx(np.mean(parts))
+    stage, state, _ = load_planner(run)
+    assert int(state.step) == steps0[-1] + 1
+    for name in state0.params:
+        same = jax.tree.all(jax.tree.map(lambda x, y: bool(np.array_equal(x, y)), state0.params[name],
+                                         state.params[name]))  # fmt: skip
+        assert same == (name != "grounding" or rec["best_step"] == 0), name  # the rest is frozen
+    # the saved head scores the record's held-out error
+    g = grounding.load_grounding([world["path"], extra])
+    _, val = goal_tune.split_rooms(g, 0.4)
+    err = goal_tune.head_errors(stage, state.params, g, make_text_encoder(None).encode(g.texts), val)
+    assert err.mean() == pytest.approx(rec["after"]["grounding"]["mean_m"], rel=1e-5)
+    again = goal_tune.tune_goal_head(run, progress=False)
+    assert again == rec and checkpoint_steps(run)[-1] == steps0[-1] + 1
+    fresh = tmp_path / "planner_b"
+    shutil.copytree(ground_run / "planner", fresh)
+    px224 = grounding.write(tmp_path / "px224.npz", 1, 1, image_encoder=world["enc"], seed=2, progress=False)
+    with pytest.raises(ConfigError, match=r"px224\.npz: its views were encoded .* rendered as"):
+        goal_tune.tune_goal_head(fresh, [px224], progress=False)

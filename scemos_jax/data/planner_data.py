@@ -250,16 +250,23 @@ class PlannerLoader(WindowLoader):
 
     def _grounding_rows(self) -> dict[str, np.ndarray]:
         """This process's rows of the position's B grounding examples (class docstring)."""
-        g, t = self.grounding, self.grounding_text
         rows = self._local(
-            np.random.default_rng([self.seed, 7, self.epoch, self.step]).integers(0, len(g), self.batch_size)
-        )
-        tid = g.text[rows]
-        pose = np.broadcast_to(np.asarray([0.0, 1.0, 0.0, 0.0], np.float32), (len(rows), POSE_CHANNELS))
-        out = {"ground_image": image_input(g.features[g.view[rows]], pose), "ground_goal": g.goal[rows]}
-        if self.text_input == "tokens":
-            out["ground_text_tokens"] = np.asarray(t.tokens[tid], np.float32)
-            out["ground_text_mask"] = np.asarray(t.mask[tid], bool)
-        else:
-            out["ground_text_pooled"] = np.asarray(t.pooled[tid], np.float32)
-        return out
+            np.random.default_rng([self.seed, 7, self.epoch, self.step]).integers(0, len(self.grounding),
+                                                                                  self.batch_size)
+        )  # fmt: skip
+        return grounding_batch(self.grounding, self.grounding_text, rows, self.text_input)
+
+
+def grounding_batch(grounding, text, rows: np.ndarray, text_input: str = "tokens") -> dict[str, np.ndarray]:
+    """The ``ground_*`` arrays (PlannerLoader's docstring) of examples ``rows`` of a GroundingSet whose texts'
+    features are ``text`` (a TextFeatures)."""
+    tid = grounding.text[rows]
+    pose = np.broadcast_to(np.asarray([0.0, 1.0, 0.0, 0.0], np.float32), (len(rows), POSE_CHANNELS))
+    out = {"ground_image": image_input(grounding.features[grounding.view[rows]], pose),
+           "ground_goal": grounding.goal[rows]}  # fmt: skip
+    if text_input == "tokens":
+        out["ground_text_tokens"] = np.asarray(text.tokens[tid], np.float32)
+        out["ground_text_mask"] = np.asarray(text.mask[tid], bool)
+    else:
+        out["ground_text_pooled"] = np.asarray(text.pooled[tid], np.float32)
+    return out

@@ -119,7 +119,8 @@ def write(path: str | Path, num_rooms: int, views_per_room: int, *, image_encode
 
 class GroundingSet:
     """A grounding file loaded and checked: ``features``, ``view_room``, ``view``, ``text``, ``goal``, ``texts``,
-    ``encoder``, ``render`` as in the module docstring; ``room`` [N] is each example's room."""
+    ``encoder``, ``render`` as in the module docstring; ``room`` [N] is each example's room, ``seed`` the seed it
+    was drawn with (None for a join of several files, :func:`load_grounding`)."""
 
     KEYS = ("features", "view_room", "view", "text", "goal", "texts", "encoder", "render")
 
@@ -131,6 +132,7 @@ class GroundingSet:
                 if missing:
                     raise ValueError(f"{self.path}: not a grounding file, it lacks {missing}")
                 d = {k: z[k] for k in self.KEYS}
+                seed = int(z["seed"]) if "seed" in z.files else None
         except (OSError, ValueError, EOFError) as e:
             if isinstance(e, ValueError) and str(self.path) in str(e):
                 raise
@@ -140,7 +142,7 @@ class GroundingSet:
         self.view, self.text = d["view"].astype(np.int64), d["text"].astype(np.int64)
         self.goal = d["goal"].astype(np.float32)
         self.texts = [str(t) for t in d["texts"]]
-        self.encoder, self.render = str(d["encoder"]), str(d["render"])
+        self.encoder, self.render, self.seed = str(d["encoder"]), str(d["render"]), seed
         n = len(self.view)
         if (self.features.ndim != 3 or self.goal.shape != (n, 2) or self.text.shape != (n,)
                 or self.view_room.shape != (len(self.features),)):  # fmt: skip
@@ -154,3 +156,41 @@ class GroundingSet:
 
     def __len__(self) -> int:
         return len(self.view)
+
+
+def load_grounding(paths) -> GroundingSet:
+    """One GroundingSet of the examples of one file or of several (a list, or one string of comma-separated
+    paths), e.g. rooms drawn in two runs of ``scemos data grounding`` with different seeds. ``room`` and
+    ``view_room`` number the rooms of all files apart; the files must share the encoder and render settings
+    and be drawn with different seeds (the same seed draws the same rooms)."""
+    if isinstance(paths, (str, Path)):
+        paths = [p for p in str(paths).split(",") if p]
+    sets = [GroundingSet(p) for p in paths]
+    if not sets:
+        raise ValueError("load_grounding: no grounding file given")
+    if len(sets) == 1:
+        return sets[0]
+    first = sets[0]
+    seeds = {}
+    for g in sets:
+        if (g.encoder, g.render) != (first.encoder, first.render):
+            raise ValueError(f"{g.path}: encoded with {g.encoder!r} rendered as {g.render!r}, but {first.path} "
+                             f"with {first.encoder!r} as {first.render!r}; grounding files to join must share both")
+        if g.seed is not None and g.seed in seeds:
+            raise ValueError(f"{g.path}: drawn with seed {g.seed} as {seeds[g.seed]} (the same rooms); draw the "
+                             f"files to join with different --seed")  # fmt: skip
+        seeds[g.seed] = g.path
+    out = object.__new__(GroundingSet)
+    out.path = Path(",".join(str(g.path) for g in sets))
+    view_off = np.cumsum([0] + [len(g.features) for g in sets])[:-1]
+    text_off = np.cumsum([0] + [len(g.texts) for g in sets])[:-1]
+    room_off = np.cumsum([0] + [int(g.view_room.max()) + 1 if len(g.view_room) else 0 for g in sets])[:-1]
+    out.features = np.concatenate([g.features for g in sets])
+    out.view_room = np.concatenate([g.view_room + o for g, o in zip(sets, room_off, strict=True)])
+    out.view = np.concatenate([g.view + o for g, o in zip(sets, view_off, strict=True)])
+    out.text = np.concatenate([g.text + o for g, o in zip(sets, text_off, strict=True)])
+    out.goal = np.concatenate([g.goal for g in sets])
+    out.texts = [t for g in sets for t in g.texts]
+    out.encoder, out.render, out.seed = first.encoder, first.render, None
+    out.room = out.view_room[out.view]
+    return out

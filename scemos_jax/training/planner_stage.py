@@ -127,16 +127,20 @@ class PlannerStage:
     def _with_goal(self) -> bool:
         return self.cfg.goal_weight > 0
 
-    def _grounding_loss(self, params, batch: dict):
-        """The goal head's Huber loss and error (m) on the batch's grounding examples (``ground_*`` keys)."""
+    def _grounding_loss(self, params, batch: dict, weights=None):
+        """The goal head's Huber loss and error (m) on the batch's grounding examples (``ground_*`` keys): means
+        over the rows, or weighted by ``weights`` [B]."""
         text = batch["ground_text_tokens"] if self.cfg.text_input == "tokens" else batch["ground_text_pooled"]
         mask = batch.get("ground_text_mask")
         goal, _ = self.model.apply({"params": params}, jnp.asarray(text, jnp.float32), mask,
                                    jnp.asarray(batch["ground_image"], jnp.float32),
                                    method=MotionPlanner.predict_goal)  # fmt: skip
         goal, true = goal / GOAL_SCALE_M, jnp.asarray(batch["ground_goal"], jnp.float32) / GOAL_SCALE_M
-        loss = jnp.mean(jnp.sum(optax.huber_loss(goal, true, delta=0.25), axis=-1))
-        return loss, jnp.mean(jnp.linalg.norm(goal - true, axis=-1)) * GOAL_SCALE_M
+        per = jnp.sum(optax.huber_loss(goal, true, delta=0.25), axis=-1)
+        err = jnp.linalg.norm(goal - true, axis=-1) * GOAL_SCALE_M
+        w = jnp.ones_like(per) if weights is None else jnp.asarray(weights, jnp.float32)
+        n = jnp.maximum(jnp.sum(w), 1.0)
+        return jnp.sum(per * w) / n, jnp.sum(err * w) / n
 
     def _loss(self, out, targets, weights, batch: dict, params=None):
         """Token loss and metrics, plus the weighted goal loss when the model has a goal head (and that of the
