@@ -63,10 +63,19 @@ RECIPES = (
 BIG_WORLD = "demo-cpu-rooms60"
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
 BIG_WORLD_ROWS = (
-    ("the same run, the best of 8 up to 32 by violations and the goal head's target (`--select goal`)",
+    ("that run before `scemos tune goal-head`: its planner's own goal head, the best of 8 up to 32 by violations "
+     "(`--select scene`)", "recipe60-scene"),
+    ("the same, the best of 8 up to 32 by violations and the goal head's target (`--select goal`)",
      "recipe60-select-goal"),
+    ("its goal head trained alone on 720 grounding rooms only (no motion windows), `--select goal`",
+     "recipe60-tuned-select-goal"),
+    ("its goal head trained alone on 720 grounding rooms (other seed) and the training windows, `--select goal`",
+     "recipe60-tunedw-select-goal"),
+    ("its planner told the true goal, `--select goal` (diagnostic: the decoder's ceiling)",
+     "recipe60-oracle-goal-select-goal"),
     ("decoding the true tokens (the tokenizer's ceiling)", BIG_WORLD_ORACLE),
 )
+BIG_WORLD_SUMMARY = ("recipe60-scene", "recipe60-select-goal")  # its rows the README's summary shows too
 # the README's summary: (label, metric key, how it is read, better) over the recipe rows that are not diagnostics
 SUMMARY = (
     ("R-precision top-1 (pools of 32)", "r1", ">= 0.5", max),
@@ -174,6 +183,27 @@ def tables(results: Path) -> str:
                          for k in ("train", "val", "test")]  # fmt: skip
                 out.append(f"| {r['label']} | {r['planner_step']} | " + " | ".join(cells) + " |")
             out.append("")
+    tuned = [(p.stem.removeprefix("goal-tune-"), _load(p)) for p in sorted(results.glob("goal-tune-*.json"))]
+    if tuned:
+        out.append("**The goal head trained alone** (`scemos tune goal-head`, its `goal_tune.json`; mean error in m "
+                   "before -> after, and the fraction within 0.5 m; held out: the last 10 % of the grounding rooms "
+                   "and the planner's val windows; a run without windows trained on grounding examples "
+                   "alone):")  # fmt: skip
+        out.append("")
+        out.append("| run | grounding rooms (trained / held out) | steps (best) | held-out grounding rooms "
+                   "| within 0.5 m | val windows | within 0.5 m | seconds |")  # fmt: skip
+        out.append("|---|---|---|---|---|---|---|---|")
+        for name, r in tuned:
+            def cells(key, r=r):  # records written before the windows were added hold the grounding error alone
+                b, a = (r[k].get(key, r[k] if key == "grounding" else None) for k in ("before", "after"))
+                if not b:
+                    return "-", "-"
+                return (f"{b['mean_m']:.2f} -> {a['mean_m']:.2f}", f"{b['within_0.5m']:.2f} -> {a['within_0.5m']:.2f}")
+
+            out.append(f"| {name} | {r['rooms']['train']} / {r['rooms']['held_out']} | {r['config']['steps']} "
+                       f"({r['best_step']}) | " + " | ".join([*cells("grounding"), *cells("windows")])
+                       + f" | {r['seconds']:.0f} |")  # fmt: skip
+        out.append("")
     sweep = sorted((_load(p) for p in results.glob("sweep-*.json")), key=lambda r: (r["name"], r["guidance"]))
     if sweep:
         out.append("**Guidance scale** (`scemos eval generation --guidance S`, greedy decoding):")
@@ -258,7 +288,10 @@ def demo_runs(results: Path) -> str:
         ev = [r["evaluation"][h]["metrics"] for h in ("gt", "random")]
         pair = lambda f, key, ev=ev: " / ".join(f.format(_value(m, key)) for m in ev)  # noqa: E731
         rec = r["evaluation"]["gt"]
-        out.append(f"| {demo_command(r['config'])} | {r['seconds']['total'] / 60:.1f} | {rec['planner_step']} | "
+        wall = sum(x["seconds"]["total"] for x in [*r.get("previous_runs", []), r]) / 60
+        runs = len(r.get("previous_runs", [])) + 1
+        wall = f"{wall:.1f}" + (f" ({runs} invocations)" if runs > 1 else "")
+        out.append(f"| {demo_command(r['config'])} | {wall} | {rec['planner_step']} | "
                    f"{rec['num_samples']} ({ev[0]['goal_samples']}) | {pair('{:.3f}', 'goal_accuracy')} | "
                    f"{pair('{:.3f}', 'scene_violations')} | {pair('{:.2f}', 'direction_cosine')} | "
                    f"{pair('{:.3f}', 'r1')} | {pair('{:.3f}', 'fid')} |")  # fmt: skip
@@ -326,14 +359,19 @@ def summary(results: Path) -> str:
     for r in (_load(path) for path in sorted(results.glob("demo-*.json"))):
         name, diff = closest_size(r["config"])
         same = seed0["gt"] and drawn(r["evaluation"]["gt"]) == drawn(seed0["gt"])
-        if r["config"]["seed"] and name == "cpu" and set(diff) <= {"candidates", "max_candidates"} and same:
+        # the recipe as seed 0's rows ran it: before the goal-head step, plans picked by scene violations
+        before_tune = not r["config"].get("goal_tune_steps") and r["config"].get("select", "scene") == "scene"
+        tune_fields = {"goal_tune_steps", "goal_tune_rooms", "select"}
+        if (r["config"]["seed"] and name == "cpu" and set(diff) <= {"candidates", "max_candidates", *tune_fields}
+                and before_tune and same):  # fmt: skip
             runs.append((r["config"]["seed"], {h: e["metrics"] for h, e in r["evaluation"].items()}))
     runs = [(seed, m) for seed, m in runs if len(m) == 2]
     if len(runs) > 1:
         cell = lambda h: ", ".join(f"{name} " + " / ".join(fmt(_value(m[h], key)) for _, m in runs)  # noqa: E731
                                    for name, key in (("goal", "goal_accuracy"), ("violations", "scene_violations")))
         seeds = " / ".join(str(seed) for seed, _ in runs)
-        out.append(f"| the CPU recipe, best of 8 plans without extra rounds, seeds {seeds} (each its own world) "
+        out.append(f"| the CPU recipe before its goal-head step, best of 8 plans by violations without extra "
+                   f"rounds, seeds {seeds} (each its own world) "
                    f"| | | {cell('gt')} | {cell('random')} | |")  # fmt: skip
     big = _load(results / f"{BIG_WORLD}.json")
     if big:  # the CPU recipe on a larger world: its demo run, and the true tokens decoded on it
@@ -345,7 +383,7 @@ def summary(results: Path) -> str:
                    f"{metrics_cell(ev['gt']['metrics'])} | {metrics_cell(ev['random']['metrics'])} | |")  # fmt: skip
         for label, stem in BIG_WORLD_ROWS:
             recs = _evals(results, stem)
-            if stem != BIG_WORLD_ORACLE and any(recs.values()):
+            if stem in BIG_WORLD_SUMMARY and any(recs.values()):
                 cells = " | ".join(metrics_cell(r["metrics"]) if r else "-" for r in recs.values())
                 out.append(f"| {label} | | | {cells} | |")
         oracle = _evals(results, BIG_WORLD_ORACLE)["gt"]

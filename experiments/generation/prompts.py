@@ -6,9 +6,10 @@
 For each test room of the run's dataset, ``--per-room`` prompts from the world's own templates ("approach the
 <colour> <object>", "sit on the armchair", ...; scemos_jax.demo's prompt draw, seed 0) are generated as a user
 would: two segments from the default start (a free spot drawn with the seed, facing +z), the best of
-``--candidates`` plans per segment up to ``--max-candidates``. The JSON lists, per prompt, the ground-plane
-distance from the first and the last frame's pelvis to the object's footprint, and the count of prompts that
-start out of reach (> 0.5 m) and end within it. ``--save DIR`` also writes each motion's files (GIF, BVH, glTF).
+``--candidates`` plans per segment up to ``--max-candidates``, picked by ``--select``. The JSON lists, per prompt,
+the ground-plane distance from the first and the last frame's pelvis to the object's footprint, and the count of
+prompts that start out of reach (> 0.5 m) and end within it. ``--save DIR`` also writes each motion's files
+(GIF, BVH, glTF).
 """
 
 from __future__ import annotations
@@ -28,13 +29,14 @@ def main(argv=None) -> int:
     from scemos_jax import fileio
     from scemos_jax.demo import _distance_to_object, _prompts
     from scemos_jax.evaluation.generation_eval import GOAL_RADIUS
-    from scemos_jax.generation import Generator
+    from scemos_jax.generation import SELECTIONS, Generator
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", type=Path, required=True)
     p.add_argument("--per-room", type=int, default=2)
     p.add_argument("--candidates", type=int, default=8)
     p.add_argument("--max-candidates", type=int, default=32)
+    p.add_argument("--select", default="scene", choices=SELECTIONS, help="what picks the best plan (as generate's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", type=Path, default=None, help="write each motion's files into DIR/<room>_<k>")
     p.add_argument("--out", type=Path, required=True)
@@ -48,7 +50,7 @@ def main(argv=None) -> int:
         for k, (prompt, obj) in enumerate(_prompts(ds, scene, rng, args.per_room)):
             t = time.perf_counter()
             result, sc = gen.generate(scene, prompt, segments=2, seed=args.seed + k, candidates=args.candidates,
-                                      max_candidates=args.max_candidates)  # fmt: skip
+                                      max_candidates=args.max_candidates, select=args.select)  # fmt: skip
             start, end = result.positions[0, 0, [0, 2]], result.positions[-1, 0, [0, 2]]
             rows.append({"scene": scene, "prompt": prompt, "object": obj,
                          "start_distance_m": round(_distance_to_object(meta, obj, start), 3),
@@ -60,7 +62,8 @@ def main(argv=None) -> int:
     away = [r for r in rows if r["start_distance_m"] > GOAL_RADIUS]
     reached = [r for r in away if r["end_distance_m"] <= GOAL_RADIUS]
     fileio.write_json(args.out, {"run": str(args.run), "dataset": str(ds.root), "candidates": args.candidates,
-                                 "max_candidates": args.max_candidates, "seed": args.seed, "prompts": rows,
+                                 "max_candidates": args.max_candidates, "select": args.select, "seed": args.seed,
+                                 "prompts": rows,
                                  "start_out_of_reach": len(away), "reached": len(reached)})  # fmt: skip
     print(f"{len(reached)} of the {len(away)} prompts that start out of reach end within {GOAL_RADIUS} m")
     return 0
