@@ -3,7 +3,8 @@
 1. build a small synthetic world and print ``scemos data info`` on it; draw one sequence (PNG + GIF);
 2. prepare the scene cues: height rasters, BEV views and their features, text features;
 3. train the tokenizer, evaluate it on the test split (MPJPE, MPJVE, contact, penetration);
-4. train the planner on the tokenizer's codes, and the trajectory refiner;
+4. train the planner on the tokenizer's codes (then, with ``goal_tune_steps``, its view goal head alone on more
+   grounding rooms: ``scemos tune goal-head``), and the trajectory refiner;
 5. train the text-motion evaluator and score generation on the test split's annotations (``scemos eval
    generation``: FID, diversity, R-precision, MM-Dist, PFC, foot skating, contact, penetration, goal accuracy,
    scene violations; ground-truth and random start headings);
@@ -11,8 +12,10 @@
    animations, and report the distance from the end of each motion to the named object.
 
 Every step resumes: a finished step is skipped (its output exists), an interrupted training run continues from
-its last checkpoint. Outputs go to ``OUT`` (default ``demo_out``): ``world/``, ``run/{tokenizer,planner,
-refiner}/``, ``evaluator/``, ``eval/<gt|random>.json``, ``generated/<k>/``, ``report.json`` and ``report.md``.
+its last checkpoint; an evaluation of another planner checkpoint or selection is redone, and ``report.json``
+keeps the earlier invocations' settings and times (``previous_runs``). Outputs go to ``OUT`` (default
+``demo_out``): ``world/``, ``run/{tokenizer,planner,refiner}/``, ``evaluator/``, ``eval/<gt|random>.json``,
+``generated/<k>/``, ``report.json`` and ``report.md``.
 """
 
 from __future__ import annotations
@@ -337,9 +340,10 @@ def _markdown(r: dict) -> str:
 # view, the view goal head on 60 rooms of grounding examples, its goal fed to every token, token corruption, 400
 # planner steps, the best of 4 plans, up to 16 while the best still violates; about 15 minutes on 2 cores);
 # "demo-plain" is the demo before it (the paper's planner on the corner view, 300 steps); "cpu" is the CPU recipe
-# of experiments/generation/README.md (24 rooms, 240 rooms of grounding examples, 2000 planner steps, the best of
-# 8 plans, up to 32; about 45 minutes); the others are the recipes measured before it, kept so that their rows
-# can be rerun.
+# of experiments/generation/README.md (24 rooms, 240 rooms of grounding examples, 2000 planner steps, then the goal
+# head trained alone on 480 more rooms, the best of 8 plans, up to 32, by violations and the goal head's target;
+# about 45 minutes before the goal-head step, which adds about 20); the others are the recipes measured before it,
+# kept so that their rows can be rerun.
 _LEVERS = dict(view="ego", goal_weight=1.0, goal_head="view", goal_input=True, goal_teacher_prob=1.0,
                goal_every_token=True, token_keep_prob=0.5)  # fmt: skip
 _RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0)
@@ -349,8 +353,9 @@ SIZES = {
     # against 0.000 / 0.105 and 0.120 / 0.120 for "demo-plain" (experiments/generation/README.md)
     "demo": DemoConfig(**_LEVERS, planner_steps=400, grounding_rooms=60, candidates=4, max_candidates=16),
     "demo-plain": DemoConfig(),
-    # from random / true headings: goal accuracy 0.295 / 0.273 and scene violations 0.019 / 0.018 of the frames,
-    # against 0.114 / 0.091 and 0.078 / 0.090 for "cpu-ground" (experiments/generation/README.md)
+    # on the 60-room world (--rooms 60), from true / random headings: goal accuracy 0.468 / 0.351 and scene
+    # violations 0.011 / 0.004 of the frames, against 0.234 / 0.135 and 0.003 / 0.006 before its goal-head step and
+    # goal selection; on 24 rooms before them 0.273 / 0.295 and 0.018 / 0.019 (experiments/generation/README.md)
     "cpu": DemoConfig(**dict(_RECIPE, **_LEVERS), grounding_rooms=240, candidates=8, max_candidates=32,
                       goal_tune_steps=3000, goal_tune_rooms=480, select="goal"),
     # the token goal head: goal accuracy 0.159 against 0.114 without it (true headings)
