@@ -71,6 +71,8 @@ BIG_WORLD_ROWS = (
      "recipe60-tuned-select-goal"),
     ("its goal head trained alone on 720 grounding rooms (other seed) and the training windows, `--select goal`",
      "recipe60-tunedw-select-goal"),
+    ("the same on 1200 grounding rooms (240 + 480 + 480 of seeds 0, 2, 3), `--select goal`",
+     "recipe60-tuned1200-select-goal"),
     ("its planner told the true goal, `--select goal` (diagnostic: the decoder's ceiling)",
      "recipe60-oracle-goal-select-goal"),
     ("decoding the true tokens (the tokenizer's ceiling)", BIG_WORLD_ORACLE),
