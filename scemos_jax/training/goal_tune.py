@@ -86,18 +86,29 @@ def head_error_fn(stage):
     return errors
 
 
-def head_errors(stage, params, grounding, text, rows: np.ndarray, batch_size: int = 512, *, fn=None) -> np.ndarray:
-    """Distance (m) between the head's goal and the true target for examples ``rows`` [N] of a GroundingSet
-    (``fn``: a :func:`head_error_fn` of ``stage`` to reuse its compilation)."""
+def _grounding_batches(grounding, text, rows: np.ndarray, text_input: str, batch_size: int = 512):
+    """[(ground_* batch, rows it holds)] of examples ``rows``, each batch padded to ``batch_size`` (one shape: one
+    compile)."""
     from scemos_jax.data.planner_data import grounding_batch
 
-    predict = head_error_fn(stage) if fn is None else fn
     out = []
     for i in range(0, len(rows), batch_size):
         idx = rows[i:i + batch_size]
-        pad = np.concatenate([idx, np.repeat(idx[-1:], batch_size - len(idx))])  # one shape: one compile
-        out.append(np.asarray(predict(params, grounding_batch(grounding, text, pad, stage.cfg.text_input)))[:len(idx)])
+        pad = np.concatenate([idx, np.repeat(idx[-1:], batch_size - len(idx))])
+        out.append((grounding_batch(grounding, text, pad, text_input), len(idx)))
+    return out
+
+
+def _batch_errors(params, batches, fn) -> np.ndarray:
+    out = [np.asarray(fn(params, b))[:n] for b, n in batches]
     return np.concatenate(out) if out else np.zeros((0,), np.float32)
+
+
+def head_errors(stage, params, grounding, text, rows: np.ndarray, batch_size: int = 512, *, fn=None) -> np.ndarray:
+    """Distance (m) between the head's goal and the true target for examples ``rows`` [N] of a GroundingSet
+    (``fn``: a :func:`head_error_fn` of ``stage`` to reuse its compilation)."""
+    batches = _grounding_batches(grounding, text, rows, stage.cfg.text_input, batch_size)
+    return _batch_errors(params, batches, head_error_fn(stage) if fn is None else fn)
 
 
 def _summary(errors: np.ndarray) -> dict | None:
@@ -118,9 +129,7 @@ def _as_grounding(b: dict) -> dict:
 def _window_errors(params, batches, fn) -> np.ndarray:
     """Distance (m) between the head's goal (``fn``: a :func:`head_error_fn`) and the true one for every window
     with a target of PlannerLoader ``batches``."""
-    out = []
-    for b in batches:
-        out.append(np.asarray(fn(params, _as_grounding(b)))[b["mask"] & b["goal_mask"]])
+    out = [np.asarray(fn(params, _as_grounding(b)))[b["mask"] & b["goal_mask"]] for b in batches]
     return np.concatenate(out) if out else np.zeros((0,), np.float32)
 
 
@@ -205,10 +214,11 @@ def tune_goal_head(workdir: str | Path, grounding_paths=None, cfg: GoalTuneConfi
             return optax.apply_updates(head, updates), opt_state, loss
 
         error_fn = head_error_fn(stage)
+        val_ground = _grounding_batches(grounding, text, val_rows, stage.cfg.text_input)  # built once, scored often
 
         def held_out(head):
             p = {**params, "grounding": head}
-            g = _summary(head_errors(stage, p, grounding, text, val_rows, fn=error_fn))
+            g = _summary(_batch_errors(p, val_ground, error_fn))
             w = _summary(_window_errors(p, val_windows, error_fn)) if val_windows is not None else None
             return {"grounding": g, "windows": w, "score_m": float(np.mean([x["mean_m"] for x in (g, w) if x]))}
 
