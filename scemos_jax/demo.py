@@ -357,7 +357,7 @@ SIZES = {
     # violations 0.011 / 0.004 of the frames, against 0.234 / 0.135 and 0.003 / 0.006 before its goal-head step and
     # goal selection; on 24 rooms before them 0.273 / 0.295 and 0.018 / 0.019 (experiments/generation/README.md)
     "cpu": DemoConfig(**dict(_RECIPE, **_LEVERS), grounding_rooms=240, candidates=8, max_candidates=32,
-                      goal_tune_steps=3000, goal_tune_rooms=480, select="goal"),
+                      goal_tune_steps=3000, goal_tune_rooms=480, select="goal", image_encoder="dinov2-imgfocus+g16"),
     # the token goal head: goal accuracy 0.159 against 0.114 without it (true headings)
     "cpu-goal": DemoConfig(**_RECIPE),
     # the view goal head, 240 rooms of grounding examples and the goal fed to the decoder as one prefix slot

@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import re
 import time
 from pathlib import Path
 
@@ -134,8 +135,11 @@ NAMED_IMAGE_ENCODERS = {"builtin-patchstats-v1-": "builtin-patchstats", "efficie
 
 def _named_encoder(encoder_id: str):
     """The ``make_image_encoder`` argument of a shipped encoder whose id this is (None, the default, for a
-    user's file, which must then be passed and is checked against the id)."""
-    return next((arg for prefix, arg in NAMED_IMAGE_ENCODERS.items() if encoder_id.startswith(prefix)), None)
+    user's file, which must then be passed and is checked against the id); ``+g<N>`` for one whose id ends
+    ``-g7+<N>`` (its fine grid)."""
+    arg = next((arg for prefix, arg in NAMED_IMAGE_ENCODERS.items() if encoder_id.startswith(prefix)), None)
+    fine = re.search(r"-g7\+(\d+)$", encoder_id)
+    return f"{arg}+g{fine.group(1)}" if arg and fine else arg
 
 
 def _crossfade(pos, quat, con, new_pos, new_quat, new_con) -> None:

@@ -234,3 +234,40 @@ def test_the_default_image_encoder_is_dinov2():
     pytest.importorskip("onnx")
     enc = make_image_encoder(None)
     assert enc.id.startswith("dinov2-vits14-imgfocus-") and enc.feature_dim == 384
+
+
+def test_fine_grid_follows_the_7x7_patches(tmp_path):
+    """``fine_grid``: every row holds the 7 x 7 pooled patches (as without it), then the model's patches pooled
+    to the fine grid (the patches themselves at the model's own grid); the id and ``+g<N>`` names say so."""
+    path = _dino_like(tmp_path / "vit.onnx", size=224, registers=0)
+    coarse, fine = ImageEncoder(path), ImageEncoder(path, fine_grid=16)
+    assert (coarse.num_patches, fine.num_patches) == (49, 49 + 256)
+    assert fine.id == coarse.id + "+16" and coarse.id.endswith("-g7")
+    imgs = np.random.default_rng(2).integers(0, 256, (3, 224, 224, 3), dtype=np.uint8)
+    x = (imgs / 255.0 - np.asarray(IMAGENET_MEAN)) / np.asarray(IMAGENET_STD)
+    patches = x.reshape(3, 16, 14, 16, 14, 3).mean(axis=(2, 4)).reshape(3, 256, 3)
+    out = fine.encode(imgs)
+    assert out.shape == (3, 305, 3)
+    np.testing.assert_array_equal(out[:, :49], coarse.encode(imgs))
+    np.testing.assert_allclose(out[:, 49:], patches, atol=1e-5)
+    np.testing.assert_allclose(ImageEncoder(path, fine_grid=8).encode(imgs)[:, 49:],
+                               adaptive_avg_pool(patches, 16, 16, 8), atol=1e-5)  # fmt: skip
+    assert make_image_encoder(f"{path}+g16").id == fine.id
+    for bad in (7, 17):
+        with pytest.raises(EncoderError, match=f"fine_grid={bad} must be finer than 7") as e:
+            ImageEncoder(path, fine_grid=bad)
+        assert str(path) in str(e.value)
+    assert coarse.encode(np.zeros((0, 224, 224, 3), np.uint8)).shape == (0, 49, 3)
+    assert fine.encode(np.zeros((0, 224, 224, 3), np.uint8)).shape == (0, 305, 3)
+
+
+def test_a_runs_fine_grid_encoder_is_named_again():
+    """Generation rebuilds a shipped encoder from the id a run recorded, fine grid included."""
+    from scemos_jax.generation import _named_encoder
+    from scemos_jax.training.planner_run import view_patches
+
+    base = "dinov2-vits14-imgfocus-02d8a65f37ff-224px-imagenet-p14-pre1-g7"
+    assert (_named_encoder(base), _named_encoder(base + "+16")) == ("dinov2-imgfocus", "dinov2-imgfocus+g16")
+    assert _named_encoder("myvit-0123abcd-224px-imagenet-p14-pre1-g7+16") is None  # a user's file: passed
+    assert view_patches(49) == {"image_patches": 49, "goal_patches": 0}
+    assert view_patches(49 + 256) == {"image_patches": 49, "goal_patches": 256}

@@ -261,3 +261,52 @@ def test_tune_goal_head_trains_the_head_alone_and_saves_the_next_checkpoint(worl
     px224 = grounding.write(tmp_path / "px224.npz", 1, 1, image_encoder=world["enc"], seed=2, progress=False)
     with pytest.raises(ConfigError, match=r"px224\.npz: its views were encoded .* rendered as"):
         goal_tune.tune_goal_head(fresh, [px224], progress=False)
+
+
+def test_goal_head_on_the_encoders_fine_grid_end_to_end(world, ground_run, tmp_path):
+    """An image encoder with a fine grid (``fine_grid``; ``+g<N>``) gives the view goal head its own patches:
+    the planner run derives goal_patches from the view cache, trains on grounding files of that encoder,
+    generates with it, and `scemos tune goal-head` tunes it; the decoder's patches stay the 7 x 7 ones."""
+    import shutil
+
+    from test_encoders import _dino_like
+
+    from scemos_jax.data.format import load_dataset
+    from scemos_jax.features.encoders import ImageEncoder
+    from scemos_jax.generation import Generator
+    from scemos_jax.models.planner import MotionPlanner
+    from scemos_jax.training import goal_tune
+
+    enc = ImageEncoder(_dino_like(tmp_path / "vit.onnx", size=112, registers=0), fine_grid=8)
+    shutil.copytree(world["ds"].root, tmp_path / "world", ignore=shutil.ignore_patterns("views"))
+    ds = load_dataset(tmp_path / "world")
+    prepare(ds, image_encoder=enc, render_opts={**RENDER, "view": "ego"}, progress=False)
+    assert find_view_cache(ds, enc.id, "ego").features.shape[1:] == (49 + 64, 3)
+    ground = grounding.write(tmp_path / "ground.npz", 3, 2, image_encoder=enc, render_opts=RENDER, progress=False)
+    runs = tmp_path / "runs"
+    with persistent_compile_cache(world["base"] / "jax_cache"):
+        tok = [f"data.path={ds.root}", f"train.batch_size={BATCH}", "train.steps=2", "train.ckpt_every=2"]
+        assert train_tokenizer_main(TOKENIZER_CFG, runs / "tokenizer", tok, progress=False) == 0
+        over = ["features.view=ego", f"features.image_encoder={enc.id}", "model.goal_head=view",
+                "model.goal_weight=1.0", "model.goal_input=True", f"data.grounding={ground}",
+                f"train.batch_size={BATCH}"]  # fmt: skip
+        assert train_planner_main(f"{PLANNER_CFG}:tiny", runs / "planner", over, progress=False) == 0
+        stage, state, _ = load_planner(runs / "planner")
+        assert (stage.cfg.image_patches, stage.cfg.goal_patches, stage.cfg.image_dim) == (49, 64, 7)
+        assert state.params["grounding"]["patch_xz"].shape == (64, 2)
+        assert state.params["image_pos"].shape[0] == 49
+        rec = goal_tune.tune_goal_head(runs / "planner", [ground],
+                                       goal_tune.GoalTuneConfig(steps=2, eval_every=1, val_fraction=0.4),
+                                       progress=False)  # fmt: skip
+    assert np.isfinite(rec["after"]["score_m"])
+    shutil.copytree(ground_run / "refiner", runs / "refiner")  # the same world's motion statistics
+    gen = Generator.load(runs, image_encoder=enc)
+    result, _ = gen.generate(ds.scenes[0].id, "walk to the chair", start=None, segments=1, seed=0)
+    assert result.goals.shape == (1, 2) and np.isfinite(result.goals).all()
+    from scemos_jax.data.planner_data import image_input
+
+    image = image_input(enc.encode(result.bev[0][None]), np.array([[0.0, 1.0, 0.0, 0.0]], np.float32))
+    tf = gen.text_encoder.encode(["walk to the chair"])
+    _, att = gen.plan_stage.model.apply({"params": gen.plan_state.params}, tf.tokens, tf.mask, image,
+                                        method=MotionPlanner.predict_goal)  # fmt: skip
+    assert att.shape == (1, 64)

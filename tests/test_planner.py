@@ -502,6 +502,61 @@ def test_view_goal_head_finds_the_marked_patch_and_feeds_the_decoder():
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_goal_head_on_its_own_finer_grid():
+    """goal_patches: the image input carries the head's finer grid after the decoder's patches. The head reads
+    only those (and the pose), the decoder only its own, and a head trained on goals marked in the fine grid
+    finds them in new images more closely than the coarse grid's patch centres could."""
+    from scemos_jax.models.planner import ego_patch_floor_xz
+
+    cfg = tiny(goal_weight=1.0, goal_head="view", image_patches=9, goal_patches=36, cond_drop_prob=0.0)
+    assert (cfg.input_patches, cfg.goal_grid_patches) == (45, 36)
+    stage = PlannerStage(cfg, OptimConfig.cosine(lr=3e-3, warmup_steps=1, total_steps=300))
+
+    def batch_of(seed, n=32):
+        rng = np.random.default_rng(seed)
+        b = random_planner_batch(cfg, n, seed=seed)
+        b["image"][..., :-4] = 0.1 * rng.standard_normal((n, 45, cfg.image_dim - 4))
+        b["image"][..., -4:] = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
+        cell = rng.integers(0, 36, n)
+        b["image"][np.arange(n), 9 + cell, 0] = 3.0  # the marker is in the fine grid only
+        b["goal"], b["goal_mask"] = ego_patch_floor_xz(6)[cell], np.ones(n, bool)
+        return b
+
+    state = stage.init_state(jax.random.key(0), batch_of(0))
+    assert state.params["grounding"]["patch_xz"].shape == (36, 2)
+    step = jax.jit(stage.train_step)
+    for i in range(300):
+        state, _ = step(state, batch_of(i), jax.random.key(1))
+    new = batch_of(10_000)
+    text, mask, image = jnp.asarray(new["text_tokens"]), jnp.asarray(new["text_mask"]), new["image"]
+
+    def head(img):
+        return stage.model.apply({"params": state.params}, text, mask, jnp.asarray(img),
+                                 method=MotionPlanner.predict_goal)  # fmt: skip
+
+    goal, att = head(image)
+    assert att.shape == (32, 36)
+    err = np.linalg.norm(np.asarray(goal) - new["goal"], axis=-1)
+    coarse = np.linalg.norm(new["goal"][:, None] - ego_patch_floor_xz(3)[None], axis=-1).min(1)
+    assert err.mean() < 0.5 * coarse.mean()
+    other = image.copy()
+    other[:, :9, :-4] = 5.0  # the decoder's patches: no effect on the head
+    np.testing.assert_array_equal(np.asarray(head(other)[0]), np.asarray(goal))
+    other = image.copy()
+    other[:, 9:, :-4] = 0.0  # the head's grid: a different goal
+    assert not np.allclose(np.asarray(head(other)[0]), np.asarray(goal), atol=1e-3)
+    tokens = jnp.concatenate([jnp.full((B, 1), cfg.start_id), jnp.asarray(new["tokens"][:B, :3])], axis=1)
+    logits = stage.model.apply({"params": state.params}, tokens, text[:B], mask[:B], jnp.asarray(image[:B]))
+    other = image[:B].copy()
+    other[:, 9:, :-4] = 0.0  # without goal_input the decoder never reads the head's grid
+    same = stage.model.apply({"params": state.params}, tokens, text[:B], mask[:B], jnp.asarray(other))
+    np.testing.assert_array_equal(np.asarray(logits), np.asarray(same))
+    with pytest.raises(ValueError, match=r"must be \[B, 45, 10\]"):
+        check_planner_batch(cfg, {**new, "image": new["image"][:, :9]})
+    with pytest.raises(ValueError, match="square patch grid"):
+        tiny(goal_weight=1.0, goal_head="view", image_patches=9, goal_patches=10)
+
+
 def test_goal_input_teacher_rows_feed_the_true_goal():
     """In training, rows with a target feed the true goal with probability goal_teacher_prob: with 1 the
     loss depends on the batch's goals, with 0 it does not (the head's prediction is fed)."""

@@ -9,7 +9,7 @@
     views/<key>/                          BEV renders' image features
         key.json                          image encoder id, render settings (id and options), view cell size
         views.json                        per view: scene, cell (ix, iz), render point (x, z), camera
-        features.npy [V, 49, C] float32   image features per view
+        features.npy [V, P, C] float32    image features per view (P = 49, or 49 + the encoder's fine grid)
         images/<scene>.png                one example render per scene, for inspection
 
 Which views are rendered (the rule that bounds their count): the floor is divided into square cells of
@@ -138,7 +138,7 @@ class ViewCache:
 
     key: dict
     views: list[dict]  # scene, ix, iz, [hb,] x, z, yaw, camera {origin, target}
-    features: np.ndarray  # [V, 49, C] float32
+    features: np.ndarray  # [V, P, C] float32 (P = 49 [+ fine grid])
     cell: float
     index: dict  # (scene id, ix, iz) -> view row; ego views: (scene id, ix, iz, heading bin)
 
@@ -246,7 +246,7 @@ def prepare_views(
         with np.load(chunks / f"{c0 // CHUNK:05d}.npz") as z:
             feats.append(z["features"])
             cams.append(z["cameras"])
-    features = np.concatenate(feats) if feats else np.zeros((0, 49, encoder.feature_dim), np.float32)
+    features = np.concatenate(feats) if feats else np.zeros((0, encoder.num_patches, encoder.feature_dim), np.float32)
     cameras = np.concatenate(cams) if cams else np.zeros((0, 7))
     views = [
         {"scene": c[0], "ix": c[1], "iz": c[2], **({"hb": c[3]} if ego else {}), "x": (c[1] + 0.5) * cell,

@@ -550,9 +550,10 @@ def efficientnet_lite0_onnx(weights: str | os.PathLike | None = None, cache: str
 
 
 def efficientnet_lite0_encoder(
-    batch_size: int = 32, *, weights: str | os.PathLike | None = None, cache: str | os.PathLike | None = None
+    batch_size: int = 32, *, weights: str | os.PathLike | None = None, cache: str | os.PathLike | None = None,
+    fine_grid: int = 0,
 ) -> ImageEncoder:
     """The frozen ImageNet EfficientNet-Lite0 image encoder: ``encode(uint8 [B, H, W, 3]) -> float32
     [B, 49, 1280]`` (images resized to 224 px; one token per 32 px patch). Its ``id`` names the model and the
     sha256 of the built ONNX file (``efficientnet-lite0-<sha>-224px-unit-p32-pre0-g7``)."""
-    return ImageEncoder(efficientnet_lite0_onnx(weights, cache), batch_size=batch_size)
+    return ImageEncoder(efficientnet_lite0_onnx(weights, cache), batch_size=batch_size, fine_grid=fine_grid)

@@ -79,6 +79,10 @@ class PlannerConfig:
     text_dim: int = 1024
     image_dim: int = 768
     image_patches: int = 49
+    # the goal head's own patch grid (0: it reads the decoder's image_patches): with goal_patches = n * n, every
+    # image input carries n x n finer patches after the decoder's (an encoder's fine_grid, e.g.
+    # "dinov2-imgfocus+g16": 16 x 16 patches of 0.63 m on the ego view's floor, against the 7 x 7 grid's 1.4 m)
+    goal_patches: int = 0
     max_text_tokens: int = 64  # text slots of the prefix (token input); longer prompts are an error
     conditioning: str = "prefix"
     text_input: str = "tokens"
@@ -128,12 +132,15 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.goal_weight must be >= 0, got {self.goal_weight}")
         if self.goal_head not in GOAL_HEADS:
             raise ValueError(f"PlannerConfig.goal_head must be one of {GOAL_HEADS}, got {self.goal_head!r}")
+        if self.goal_patches < 0:
+            raise ValueError(f"PlannerConfig.goal_patches must be >= 0, got {self.goal_patches}")
         if self.goal_head == "view":
-            g = math.isqrt(self.image_patches)
-            if g * g != self.image_patches or self.image_dim <= POSE_CHANNELS:
+            n = self.goal_grid_patches
+            if math.isqrt(n) ** 2 != n or self.image_dim <= POSE_CHANNELS:
                 raise ValueError(
                     f"PlannerConfig.goal_head='view' needs a square patch grid with pose channels, got "
-                    f"image_patches={self.image_patches}, image_dim={self.image_dim}"
+                    f"{n} patches (image_patches={self.image_patches}, goal_patches={self.goal_patches}), "
+                    f"image_dim={self.image_dim}"
                 )
         if self.goal_input and (self.goal_head != "view" or self.goal_weight <= 0):
             raise ValueError("PlannerConfig.goal_input needs goal_head='view' and goal_weight > 0 (the goal it feeds "
@@ -148,6 +155,16 @@ class PlannerConfig:
                      "image_dim", "image_patches", "max_text_tokens"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def goal_grid_patches(self) -> int:
+        """Patches the view goal head scores: its own grid's, else the decoder's."""
+        return self.goal_patches or self.image_patches
+
+    @property
+    def input_patches(self) -> int:
+        """Rows of every image input: the decoder's patches, then the goal head's own."""
+        return self.image_patches + self.goal_patches
 
     @property
     def start_id(self) -> int:
@@ -176,9 +193,9 @@ class PlannerConfig:
 
 def check_text(cfg: PlannerConfig, text, text_mask, image, where: str = "planner input") -> None:
     """Raises ValueError naming ``where`` when the conditioning arrays do not fit ``cfg`` (shapes only)."""
-    if image.ndim != 3 or image.shape[1:] != (cfg.image_patches, cfg.image_dim):
+    if image.ndim != 3 or image.shape[1:] != (cfg.input_patches, cfg.image_dim):
         raise ValueError(
-            f"{where}: image features must be [B, {cfg.image_patches}, {cfg.image_dim}], got {tuple(image.shape)}"
+            f"{where}: image features must be [B, {cfg.input_patches}, {cfg.image_dim}], got {tuple(image.shape)}"
         )
     b = image.shape[0]
     if cfg.text_input == "pooled":
@@ -307,12 +324,12 @@ class GoalGrounding(nn.Module):
         if text.ndim == 3:
             w = text_mask.astype(jnp.float32)[..., None]
             text = jnp.sum(text * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
-        image = image.astype(jnp.float32)
+        image = image.astype(jnp.float32)[:, c.image_patches :] if c.goal_patches else image.astype(jnp.float32)
         feats, pose = image[..., :-POSE_CHANNELS], image[:, 0, -POSE_CHANNELS:]
         q = nn.Dense(self.key_dim, name="q2")(nn.gelu(nn.Dense(self.width, name="q1")(LayerNorm(name="q_ln")(text))))
         k = nn.Dense(self.key_dim, name="k2")(nn.gelu(nn.Dense(self.width, name="k1")(LayerNorm(name="k_ln")(feats))))
         att = jax.nn.softmax(jnp.einsum("bd,bpd->bp", q, k) / np.sqrt(self.key_dim), axis=-1)
-        grid = math.isqrt(c.image_patches)
+        grid = math.isqrt(c.goal_grid_patches)
         table = self.param("patch_xz", lambda _: jnp.asarray(ego_patch_floor_xz(grid)))
         return view_to_body(att @ table, pose) / GOAL_SCALE_M, att
 
@@ -406,7 +423,7 @@ class MotionPlanner(nn.Module):
             goal_vec = jnp.where(dropped, self.null_goal[None], self.goal_proj(gf))  # [B, W]
             if c.goal_every_token and c.conditioning == "prefix":
                 goal_add = jnp.where(dropped, 0.0, self.goal_token_proj(gf))
-        img = self.image_proj(image.astype(jnp.float32))  # [B, P, W]
+        img = self.image_proj(image[:, : c.image_patches].astype(jnp.float32))  # [B, P, W] (the decoder's patches)
         txt = self.text_proj(text.astype(jnp.float32))  # [B, S, W] or [B, W]
         if c.text_input == "pooled":
             txt = txt[:, None]

@@ -18,7 +18,8 @@ Config fields read here (besides :func:`scemos_jax.config.base_config`'s ``train
     model.*              the fields of :class:`~scemos_jax.models.planner.PlannerConfig` except the ones the
                          caches and the tokenizer fix: codebook_size and max_tokens (the tokenizer's K and
                          tokens per window), text_dim (text cache), image_dim = view feature dim +
-                         POSE_CHANNELS and image_patches (view cache)
+                         POSE_CHANNELS, image_patches (the 7 x 7 grid) and goal_patches (the patches after
+                         them: an encoder's fine grid, for the view goal head; view cache)
     optim.*              the fields of :class:`~scemos_jax.training.optim.OptimConfig`;
                          ``optim.total_steps`` 0 = ``train.steps`` when the run starts (kept on resume)
 
@@ -49,6 +50,7 @@ from scemos_jax.config import ConfigError, flatten
 from scemos_jax.data.planner_data import POSE_CHANNELS, PlannerLoader
 from scemos_jax.data.windows import WindowLoader, window_index
 from scemos_jax.features.cache import CacheError, TextCache, ViewCache, find_text_cache, find_view_cache
+from scemos_jax.features.encoders import PATCH_GRID
 from scemos_jax.models.planner import PlannerConfig
 from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.planner_stage import PlannerStage, random_planner_batch
@@ -66,7 +68,7 @@ TOKENS_DIR = "tokens"
 MODEL_FILE = "model.json"
 DEFAULT_TOKENIZER_DIR = "tokenizer"
 # PlannerConfig fields fixed by the tokenizer and the feature caches, never set in an experiment config
-DERIVED_FIELDS = ("codebook_size", "max_tokens", "text_dim", "image_dim", "image_patches")
+DERIVED_FIELDS = ("codebook_size", "max_tokens", "text_dim", "image_dim", "image_patches", "goal_patches")
 ENCODE_BATCH = 128
 
 
@@ -195,7 +197,7 @@ def resolve_overrides(config_spec, workdir: str | Path, overrides: Sequence[str]
 
 
 def planner_config(config: ConfigDict, *, codebook_size: int, max_tokens: int, text_dim: int, image_dim: int,
-                   image_patches: int) -> PlannerConfig:  # fmt: skip
+                   image_patches: int, goal_patches: int = 0) -> PlannerConfig:  # fmt: skip
     """The :class:`PlannerConfig` of ``config.model`` with the fields fixed by the tokenizer and the caches."""
     model = config.get("model")
     if model is None:
@@ -207,8 +209,16 @@ def planner_config(config: ConfigDict, *, codebook_size: int, max_tokens: int, t
         )
     group = ConfigDict(model.to_dict())
     group.update(codebook_size=int(codebook_size), max_tokens=int(max_tokens), text_dim=int(text_dim),
-                 image_dim=int(image_dim), image_patches=int(image_patches))  # fmt: skip
+                 image_dim=int(image_dim), image_patches=int(image_patches),
+                 goal_patches=int(goal_patches))  # fmt: skip
     return _dataclass_from(group, PlannerConfig, "model")
+
+
+def view_patches(n: int) -> dict:
+    """PlannerConfig's ``image_patches`` and ``goal_patches`` of image features with ``n`` rows per view: the
+    7 x 7 grid every image encoder gives, then its fine grid's patches when it has one (``fine_grid``)."""
+    grid = PATCH_GRID * PATCH_GRID
+    return {"image_patches": min(int(n), grid), "goal_patches": max(int(n) - grid, 0)}
 
 
 def optim_config(config: ConfigDict) -> OptimConfig:
@@ -255,7 +265,7 @@ def make_stage(config: ConfigDict, dataset, *, workdir: str | Path | None = None
     text, views = caches if caches is not None else planner_caches(config, dataset)
     cfg = planner_config(
         config, codebook_size=tcfg.codebook_size, max_tokens=tcfg.num_tokens, text_dim=text.feature_dim,
-        image_dim=views.feature_dim + POSE_CHANNELS, image_patches=int(views.features.shape[1]),
+        image_dim=views.feature_dim + POSE_CHANNELS, **view_patches(views.features.shape[1]),
     )  # fmt: skip
     if cfg.text_input == "tokens" and text.tokens.shape[1] > cfg.max_text_tokens:
         raise ConfigError(

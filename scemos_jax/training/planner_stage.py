@@ -68,7 +68,7 @@ def planner_batch_spec(cfg: PlannerConfig, batch_size: int, num_tokens: int | No
         spec["text_mask"] = jax.ShapeDtypeStruct((b, s), jnp.bool_)
     else:
         spec["text_pooled"] = jax.ShapeDtypeStruct((b, cfg.text_dim), jnp.float32)
-    spec["image"] = jax.ShapeDtypeStruct((b, cfg.image_patches, cfg.image_dim), jnp.float32)
+    spec["image"] = jax.ShapeDtypeStruct((b, cfg.input_patches, cfg.image_dim), jnp.float32)
     spec["mask"] = jax.ShapeDtypeStruct((b,), jnp.bool_)
     if cfg.goal_weight > 0:
         spec["goal"] = jax.ShapeDtypeStruct((b, 2), jnp.float32)
