@@ -63,21 +63,23 @@ RECIPES = (
 BIG_WORLD = "demo-cpu-rooms60"
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
 BIG_WORLD_ROWS = (
-    ("that run before `scemos tune goal-head`: its planner's own goal head, the best of 8 up to 32 by violations "
-     "(`--select scene`)", "recipe60-scene"),
+    ("the recipe before the 16 x 16 grid: its goal head on the 7 x 7 patches (`image_encoder=None`, "
+     "`demo-cpu-rooms60-g7.json`)", "recipe60-g7"),
+    ("that 7 x 7 run before `scemos tune goal-head`: its planner's own goal head, the best of 8 up to 32 by "
+     "violations (`--select scene`)", "recipe60-scene"),
     ("the same, the best of 8 up to 32 by violations and the goal head's target (`--select goal`)",
      "recipe60-select-goal"),
-    ("its goal head trained alone on 720 grounding rooms only (no motion windows), `--select goal`",
+    ("its 7 x 7 goal head trained alone on 720 grounding rooms only (no motion windows), `--select goal`",
      "recipe60-tuned-select-goal"),
-    ("its goal head trained alone on 720 grounding rooms (other seed) and the training windows, `--select goal`",
-     "recipe60-tunedw-select-goal"),
+    ("its 7 x 7 goal head trained alone on 720 grounding rooms (other seed) and the training windows, "
+     "`--select goal`", "recipe60-tunedw-select-goal"),
     ("the same on 1200 grounding rooms (240 + 480 + 480 of seeds 0, 2, 3), `--select goal`",
      "recipe60-tuned1200-select-goal"),
-    ("its planner told the true goal, `--select goal` (diagnostic: the decoder's ceiling)",
+    ("the 7 x 7 run's planner told the true goal, `--select goal` (diagnostic: the decoder's ceiling)",
      "recipe60-oracle-goal-select-goal"),
     ("decoding the true tokens (the tokenizer's ceiling)", BIG_WORLD_ORACLE),
 )
-BIG_WORLD_SUMMARY = ("recipe60-scene", "recipe60-select-goal")  # its rows the README's summary shows too
+BIG_WORLD_SUMMARY = ("recipe60-g7", "recipe60-scene")  # its rows the README's summary shows too
 # the README's summary: (label, metric key, how it is read, better) over the recipe rows that are not diagnostics
 SUMMARY = (
     ("R-precision top-1 (pools of 32)", "r1", ">= 0.5", max),
@@ -313,7 +315,8 @@ def closest_size(config: dict) -> tuple[str, dict]:
         size = dataclasses.asdict(SIZES[name])
         return {k: v for k, v in config.items() if k != "seed" and size.get(k) != v}
 
-    name = min(SIZES, key=lambda n: len(diff(n)))
+    # the recipe's fields decide, not its image encoder (ties: the size defined first)
+    name = min(SIZES, key=lambda n: len(diff(n).keys() - {"image_encoder"}))
     return name, diff(name)
 
 
@@ -363,7 +366,7 @@ def summary(results: Path) -> str:
         same = seed0["gt"] and drawn(r["evaluation"]["gt"]) == drawn(seed0["gt"])
         # the recipe as seed 0's rows ran it: before the goal-head step, plans picked by scene violations
         before_tune = not r["config"].get("goal_tune_steps") and r["config"].get("select", "scene") == "scene"
-        tune_fields = {"goal_tune_steps", "goal_tune_rooms", "select"}
+        tune_fields = {"goal_tune_steps", "goal_tune_rooms", "select", "image_encoder"}
         if (r["config"]["seed"] and name == "cpu" and set(diff) <= {"candidates", "max_candidates", *tune_fields}
                 and before_tune and same):  # fmt: skip
             runs.append((r["config"]["seed"], {h: e["metrics"] for h, e in r["evaluation"].items()}))
