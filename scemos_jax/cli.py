@@ -269,7 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     q = data.add_parser("prepare", help="height rasters, BEV view features and text features (cached, resumable)")
     q.add_argument("dir", type=Path)
     q.add_argument("--image-encoder", type=Path, default=None,
-                   help="ONNX file, or dinov2-imgfocus (default), efficientnet-lite0, builtin-patchstats")  # fmt: skip
+                   help="ONNX file, or dinov2-imgfocus (default), efficientnet-lite0, builtin-patchstats; a +g<N> "
+                        "suffix also keeps an N x N grid for the view goal head (dinov2-imgfocus+g16)")  # fmt: skip
     q.add_argument("--text-encoder", type=Path, default=None, help="T5 ONNX file (default: MiniLM-L3, offline)")
     q.add_argument("--tokenizer", type=Path, default=None,
                    help="tokenizer.json (or a BERT-uncased WordPiece vocab.txt) of --text-encoder")  # fmt: skip
