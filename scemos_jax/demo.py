@@ -349,9 +349,11 @@ _LEVERS = dict(view="ego", goal_weight=1.0, goal_head="view", goal_input=True, g
 _RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0)
 _GROUND = dict(_RECIPE, goal_head="view", goal_input=True, grounding_rooms=240)
 SIZES = {
-    # from true / random headings: goal accuracy 0.105 / 0.105 and scene violations 0.001 / 0.001 of the frames,
-    # against 0.000 / 0.105 and 0.120 / 0.120 for "demo-plain" (experiments/generation/README.md)
-    "demo": DemoConfig(**_LEVERS, planner_steps=400, grounding_rooms=60, candidates=4, max_candidates=16),
+    # from true / random headings: goal accuracy 0.211 / 0.053 and scene violations 0.0001 / 0.0002 of the frames
+    # with the goal head on the 16 x 16 patches (12.0 min), against 0.105 / 0.105 and 0.001 / 0.001 on the 7 x 7
+    # ones and 0.000 / 0.105 and 0.120 / 0.120 for "demo-plain" (19 annotations; experiments/generation/README.md)
+    "demo": DemoConfig(**_LEVERS, planner_steps=400, grounding_rooms=60, candidates=4, max_candidates=16,
+                       image_encoder="dinov2-imgfocus+g16"),
     "demo-plain": DemoConfig(),
     # on the 60-room world (--rooms 60), from true / random headings: goal accuracy 0.613 / 0.423 and scene
     # violations 0.010 / 0.011 of the frames with the goal head on the 16 x 16 grid (dinov2-imgfocus+g16), against
