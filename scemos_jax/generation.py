@@ -40,6 +40,7 @@ import numpy as np
 
 from scemos_jax import motion
 from scemos_jax import rotations as R
+from scemos_jax.features.encoders import PATCH_GRID
 from scemos_jax.models.tokenizer import decoder_stream_state, denormalize, sample_scene_cue, token_cue_points
 
 DEFAULT_OVERLAP = 4  # tokens (16 frames) a segment shares with the one before it
@@ -138,7 +139,7 @@ def _named_encoder(encoder_id: str):
     user's file, which must then be passed and is checked against the id); ``+g<N>`` for one whose id ends
     ``-g7+<N>`` (its fine grid)."""
     arg = next((arg for prefix, arg in NAMED_IMAGE_ENCODERS.items() if encoder_id.startswith(prefix)), None)
-    fine = re.search(r"-g7\+(\d+)$", encoder_id)
+    fine = re.search(rf"-g{PATCH_GRID}\+(\d+)$", encoder_id)
     return f"{arg}+g{fine.group(1)}" if arg and fine else arg
 
 

@@ -324,7 +324,7 @@ class GoalGrounding(nn.Module):
         if text.ndim == 3:
             w = text_mask.astype(jnp.float32)[..., None]
             text = jnp.sum(text * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
-        image = image.astype(jnp.float32)[:, c.image_patches :] if c.goal_patches else image.astype(jnp.float32)
+        image = (image[:, c.image_patches :] if c.goal_patches else image).astype(jnp.float32)  # the head's grid
         feats, pose = image[..., :-POSE_CHANNELS], image[:, 0, -POSE_CHANNELS:]
         q = nn.Dense(self.key_dim, name="q2")(nn.gelu(nn.Dense(self.width, name="q1")(LayerNorm(name="q_ln")(text))))
         k = nn.Dense(self.key_dim, name="k2")(nn.gelu(nn.Dense(self.width, name="k1")(LayerNorm(name="k_ln")(feats))))
