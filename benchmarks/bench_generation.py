@@ -1,12 +1,12 @@
 """End-to-end generation latency for 80 frames at the paper's model sizes, per stage (CPU or GPU).
 
-    .venv/bin/python benchmarks/bench_generation.py [--repeats 3] [--segments 1]
+    .venv/bin/python benchmarks/bench_generation.py [--repeats 3] [--segments 1] [--candidates 1] [--variants all]
 
 Stages: BEV render (Mitsuba), frozen encoders (image + text, ONNX Runtime), planning (8 layers x 512, 20
 tokens, classifier-free guidance, KV cache), causal decoding with a heightmap re-sampled per token (tokenizer
 width 512, K = 1024 x 512), trajectory refinement. Weights are random (latency does not depend on them); the
 first call compiles and is not counted. The paper reports ~8 s per 80 frames on a V100; the floor here is 2 s
-on 2 CPU cores.
+on 2 CPU cores. ``--candidates 8`` times the best of 8 plans per segment (``scemos generate --candidates 8``).
 """
 
 from __future__ import annotations
@@ -64,15 +64,16 @@ def build(tmp: Path, scene_stem: str = "patch"):
     return gen, ply, room.meta, params
 
 
-def _end_to_end(gen, ply, start, segments, repeats):
+def _end_to_end(gen, ply, start, segments, repeats, candidates=1):
     """(first call seconds, best total seconds, that run's per-stage timings)."""
+    kw = dict(start=start, segments=segments, candidates=candidates)
     t = time.perf_counter()
-    gen.generate(ply, "walk to the chair and sit down", start=start, segments=segments)
+    gen.generate(ply, "walk to the chair and sit down", **kw)
     first = time.perf_counter() - t
     runs = []
     for r in range(repeats):
         t = time.perf_counter()
-        result, _ = gen.generate(ply, "walk to the chair and sit down", start=start, segments=segments, seed=r)
+        result, _ = gen.generate(ply, "walk to the chair and sit down", seed=r, **kw)
         runs.append((time.perf_counter() - t, result.timings))
     total, timings = min(runs, key=lambda r: r[0])
     return first, total, timings
@@ -92,21 +93,24 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--segments", type=int, default=1)
+    ap.add_argument("--candidates", type=int, default=1, help="plans per segment (the best kept), as in generate")
+    ap.add_argument("--variants", default="all", help="'now' times the last variant only")
     args = ap.parse_args()
     print(f"device: {jax.devices()[0].platform} x{jax.device_count()}; load average before: {os.getloadavg()[0]:.2f}")
     frames = 80 * args.segments
     results = {}
-    for label, stem, streaming in VARIANTS:
+    for label, stem, streaming in VARIANTS if args.variants == "all" else VARIANTS[-1:]:
         with tempfile.TemporaryDirectory() as tmp:
             gen, ply, meta, params = build(Path(tmp), stem)
             gen._decode = make_causal_decoder(gen.tok_stage, streaming=streaming)
             start = ((meta.floor_min[0] + meta.floor_max[0]) / 2, (meta.floor_min[1] + meta.floor_max[1]) / 2, 0.0)
-            first, total, timings = _end_to_end(gen, ply, start, args.segments, args.repeats)
+            first, total, timings = _end_to_end(gen, ply, start, args.segments, args.repeats, args.candidates)
         results[label] = total
         stages = ", ".join(f"{k} {v:.3f}" for k, v in timings.items())
-        print(f"[{label}] parameters {params}; first call (compiles) {first:.1f} s; {frames} frames end to end "
+        print(f"[{label}] parameters {params}; {args.candidates} plan(s) per segment; first call (compiles) "
+              f"{first:.1f} s; {frames} frames end to end "
               f"{total:.3f} s (best of {args.repeats}); per stage (s): {stages}", flush=True)  # fmt: skip
-    base = results[VARIANTS[0][0]]
+    base = next(iter(results.values()))
     print("end to end, before / each: " + ", ".join(f"{k} {base / v:.2f}x" for k, v in results.items()))
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 

@@ -10,8 +10,13 @@ depend on them). The training step is jitted with state donation as the training
 :func:`scemos_jax.models.planner.generate` of 20 tokens with classifier-free guidance (cond and uncond stacked:
 2 rows), greedy, KV-cached, split into conditioning + prefill (a 1-token plan) and the token steps, which are
 set against the memory floor: each step reads all the blocks' weights once, so weight bytes / the measured read
-bandwidth bounds a step from below whatever the kernels. Each figure is the best of ``--repeats`` timings after a
-warm-up call; every configuration runs in the same process, and the ratios are to the first dtype's.
+bandwidth bounds a step from below whatever the kernels. The prompt has ``--prompt-tokens`` valid text slots (9:
+"walk to the chair and sit down" in MiniLM's tokens) of the 64; planning is timed as it runs now (the text slots
+after the prompt's dropped before the prefill) and as it ran before (every slot kept, ``trim_text=False``), and
+for 8 candidate plans of one prompt (``--candidates``: the generation loop's best-of-8) with the conditioning and
+prefill shared (``repeat=8``) against the prompt repeated 8 times on input (before). Each figure is the best of
+``--repeats`` timings after a warm-up call; every configuration runs in the same process, and the ratios are to
+the first dtype's.
 """
 
 from __future__ import annotations
@@ -46,7 +51,20 @@ def _best(fn, repeats: int) -> float:
     return min(times)
 
 
-def bench(size: str, dtype: str, steps: int, repeats: int) -> dict:
+def _best_in_turns(fns: dict, repeats: int) -> dict:
+    """The best time of each of ``fns`` over ``repeats`` rounds that call each once in turn (after a warm-up)."""
+    for fn in fns.values():
+        jax.block_until_ready(fn())
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[k].append(time.perf_counter() - t)
+    return {k: min(v) for k, v in times.items()}
+
+
+def bench(size: str, dtype: str, steps: int, repeats: int, prompt_tokens: int = 9, candidates: int = 8) -> dict:
     config = get_config(SIZE_ARGS[size])
     config.model.dtype = dtype
     cfg = planner_config(config, codebook_size=1024, max_tokens=20, text_dim=384, image_dim=388, image_patches=49)
@@ -69,16 +87,26 @@ def bench(size: str, dtype: str, steps: int, repeats: int) -> dict:
 
     step_s = _best(train_steps, repeats) / steps
     one = random_planner_batch(cfg, 1, text_len=cfg.max_text_tokens, seed=1)
+    one["text_mask"] = np.arange(cfg.max_text_tokens)[None] < prompt_tokens
     params = holder[0].params
 
-    def plan(n=20):
-        return generate(stage.model, params, one["text_tokens"], one["image"], key, text_mask=one["text_mask"],
-                        num_tokens=n, guidance_scale=2.0).tokens  # fmt: skip
+    def plan(n=20, trim=True, rows=1, shared=True):
+        rep = (lambda a: a) if shared else (lambda a: np.repeat(a, rows, axis=0))
+        return generate(stage.model, params, rep(one["text_tokens"]), rep(one["image"]), key,
+                        text_mask=rep(one["text_mask"]), num_tokens=n, guidance_scale=2.0, trim_text=trim,
+                        repeat=rows if shared else 1, greedy=rows == 1).tokens  # fmt: skip
 
     t = time.perf_counter()
     jax.block_until_ready(plan())
     plan_compile_s = time.perf_counter() - t
-    plan_s, first_s = _best(plan, repeats), _best(lambda: plan(1), repeats)  # 1 token: conditioning + prefill
+    variants = {  # timed in turns, so that a change of load on the shared cores reaches all of them alike
+        "plan": plan, "first": lambda: plan(1),  # 1 token: conditioning + prefill
+        "whole": lambda: plan(trim=False), "whole_first": lambda: plan(1, False),
+        "many": lambda: plan(rows=candidates), "many_before": lambda: plan(trim=False, rows=candidates, shared=False),
+    }  # fmt: skip
+    best = _best_in_turns(variants, max(repeats, 5))
+    plan_s, first_s, whole_s, whole_first_s = best["plan"], best["first"], best["whole"], best["whole_first"]
+    many_s, many_before_s = best["many"], best["many_before"]
     # each token step reads every weight of the blocks and the head once (both CFG rows share the read)
     step_bytes = sum(x.nbytes for k, v in params.items() if k.startswith("block") or k in ("head", "ln_f")
                      for x in jax.tree.leaves(v))  # fmt: skip
@@ -87,6 +115,8 @@ def bench(size: str, dtype: str, steps: int, repeats: int) -> dict:
         "params": sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params)), "compile_s": compile_s,
         "step_s": step_s, "plan_s": plan_s, "plan_compile_s": plan_compile_s,
         "token_s": (plan_s - first_s) / 19, "prefill_s": first_s, "step_bytes": step_bytes,
+        "plan_before_s": whole_s, "prefill_before_s": whole_first_s, "candidates": candidates,
+        "candidates_s": many_s, "candidates_before_s": many_before_s,
     }  # fmt: skip
 
 
@@ -103,6 +133,8 @@ def main() -> None:
     ap.add_argument("--dtypes", default="float32,bfloat16")
     ap.add_argument("--steps", type=int, default=3, help="training steps per timing")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--prompt-tokens", type=int, default=9, help="valid text slots of the planned prompt")
+    ap.add_argument("--candidates", type=int, default=8, help="sampled plans of one prompt")
     args = ap.parse_args()
     dev = jax.devices()[0]
     print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s), jax {jax.__version__}; "
@@ -112,7 +144,7 @@ def main() -> None:
     for size in args.sizes.split(","):
         base = None
         for dtype in args.dtypes.split(","):
-            r = bench(size, dtype, args.steps, args.repeats)
+            r = bench(size, dtype, args.steps, args.repeats, args.prompt_tokens, args.candidates)
             base = base or r
             print(
                 f"{r['size']:>6} {r['dtype']}: {r['layers']} layers x {r['width']}, batch {r['batch']}, "
@@ -126,6 +158,11 @@ def main() -> None:
                   f"{r['token_s'] * 1e3:.2f} ms; a token step reads {r['step_bytes'] / 1e6:.1f} MB of weights: "
                   f"{r['step_bytes'] / bw * 1e3:.2f} ms at the read bandwidth, so 20 tokens cannot take less "
                   f"than {20 * r['step_bytes'] / bw * 1e3:.0f} ms here", flush=True)  # fmt: skip
+            print(f"{'':>6} before (every text slot): plan {r['plan_before_s'] * 1e3:.1f} ms, prefill "
+                  f"{r['prefill_before_s'] * 1e3:.1f} ms; now {r['plan_before_s'] / r['plan_s']:.2f} x, prefill "
+                  f"{r['prefill_before_s'] / r['prefill_s']:.2f} x faster | {r['candidates']} sampled plans of one "
+                  f"prompt: {r['candidates_s'] * 1e3:.1f} ms sharing the prefix, {r['candidates_before_s'] * 1e3:.1f}"
+                  f" ms before ({r['candidates_before_s'] / r['candidates_s']:.2f} x)", flush=True)  # fmt: skip
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

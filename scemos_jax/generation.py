@@ -390,16 +390,15 @@ class Generator:
         """Motion token indices [rows, n] of one segment (always n codes: END is not allowed mid-motion), the
         first ones forced to ``prefix`` [1, m] when given; ``goal`` [1, 2] (body-frame metres) replaces the goal
         head's (goal-input planners; a diagnostic). ``rows`` > 1 plans that many from the same inputs at once
-        (different samples unless ``greedy``)."""
+        (different samples unless ``greedy``; the conditioning and the prefix are computed once for them)."""
         from scemos_jax.models.planner import generate as planner_generate
 
         cfg = self.plan_stage.cfg
         text, mask = self._text(text_features)
-        rep = lambda a: a if a is None or rows == 1 else jnp.repeat(jnp.asarray(a), rows, axis=0)  # noqa: E731
         plan = planner_generate(
-            self.plan_stage.model, self.plan_state.params, rep(text), rep(jnp.asarray(image, jnp.float32)), key,
-            text_mask=rep(mask), num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
-            top_k=top_k, greedy=greedy, allow_end=False, prefix_tokens=rep(prefix), goal=rep(goal),
+            self.plan_stage.model, self.plan_state.params, text, jnp.asarray(image, jnp.float32), key,
+            text_mask=mask, num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
+            top_k=top_k, greedy=greedy, allow_end=False, prefix_tokens=prefix, goal=goal, repeat=rows,
         )  # fmt: skip
         return np.asarray(plan.tokens)
 

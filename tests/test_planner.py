@@ -15,6 +15,7 @@ from scemos_jax.models.planner import (
     generate,
     sample_drop_masks,
     teacher_forcing,
+    text_slots,
 )
 from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.planner_stage import (
@@ -121,6 +122,59 @@ def test_kv_cache_equals_full_recompute(conditioning, text_input):
         assert plan.tokens.shape == (B, n) and plan.tokens.dtype == jnp.int32
         # the sequences differ between prompts (the conditioning reaches the logits)
         assert len({tuple(r) for r in ref_tok.tolist()}) > 1
+
+
+def test_trimmed_text_slots_give_the_same_plan():
+    """generate drops the text slots after every row's last valid one (to a power of two >= 8): the same tokens
+    and logits as the whole padded prefix, the full decoder's included, guided or not."""
+    long = 40
+    cfg = tiny(max_text_tokens=long)
+    m, params = init(cfg)
+    text, _, image = inputs(cfg, seed=6)
+    text = jax.random.normal(jax.random.PRNGKey(7), (B, long, cfg.text_dim))  # padding rows are noise
+    mask = jnp.arange(long)[None] < jnp.asarray([3, 9, 1])[:, None]
+    assert text_slots(np.asarray(mask)) == 16 and text_slots(np.asarray(mask)[[0, 2]]) == 8
+    assert text_slots(np.ones((1, long), bool)) == long and text_slots(np.zeros((1, long), bool)) == 8
+    n = cfg.max_tokens + 1
+    for scale in (None, 2.0):
+        kw = dict(text_mask=mask, num_tokens=n, guidance_scale=scale, return_logits=True)
+        trimmed = generate(m, params, text, image, jax.random.PRNGKey(0), **kw)
+        whole = generate(m, params, text, image, jax.random.PRNGKey(0), trim_text=False, **kw)
+        np.testing.assert_array_equal(np.asarray(trimmed.tokens), np.asarray(whole.tokens))
+        np.testing.assert_allclose(np.asarray(trimmed.logits), np.asarray(whole.logits), atol=1e-5, rtol=1e-5)
+        ref_tok, ref_logits = full_decode(m, params, text, mask, image, n, scale)
+        np.testing.assert_array_equal(np.asarray(trimmed.tokens), ref_tok)
+        np.testing.assert_allclose(np.asarray(trimmed.logits), ref_logits, atol=1e-5, rtol=1e-5)
+    # the padding's content never reaches the plan
+    noise = jnp.where(mask[..., None], text, 100.0 * jax.random.normal(jax.random.PRNGKey(8), text.shape))
+    other = generate(m, params, noise, image, jax.random.PRNGKey(0), **kw)  # kw: the guided call's
+    np.testing.assert_allclose(np.asarray(other.logits), np.asarray(trimmed.logits), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("greedy", [True, False])
+def test_repeat_shares_the_conditioning_and_equals_repeated_inputs(greedy):
+    """repeat=r plans each input row r times from one conditioning and prefill: the same tokens and logits as
+    the rows repeated on input, forced prefix tokens included; sampled rows of one input differ."""
+    cfg = tiny()
+    m, params = init(cfg)
+    text, mask, image = inputs(cfg, seed=9, b=2)
+    r, n = 4, cfg.max_tokens
+    prefix = jnp.asarray([[3, 1], [0, 5]], jnp.int32)
+    kw = dict(num_tokens=n, guidance_scale=2.0, greedy=greedy, temperature=3.0, allow_end=False, return_logits=True)
+    shared = generate(m, params, text, image, jax.random.PRNGKey(1), text_mask=mask, prefix_tokens=prefix,
+                      repeat=r, **kw)  # fmt: skip
+    rep = lambda a: jnp.repeat(a, r, axis=0)  # noqa: E731
+    each = generate(m, params, rep(text), rep(image), jax.random.PRNGKey(1), text_mask=rep(mask),
+                    prefix_tokens=rep(prefix), **kw)  # fmt: skip
+    assert shared.tokens.shape == (2 * r, n)
+    np.testing.assert_array_equal(np.asarray(shared.tokens), np.asarray(each.tokens))
+    np.testing.assert_allclose(np.asarray(shared.logits), np.asarray(each.logits), atol=1e-5, rtol=1e-5)
+    tokens = np.asarray(shared.tokens)
+    assert (tokens[:r, :2] == [3, 1]).all() and (tokens[r:, :2] == [0, 5]).all()
+    distinct = len({tuple(row) for row in tokens[:r].tolist()})
+    assert distinct == 1 if greedy else distinct > 1
+    with pytest.raises(ValueError, match="repeat"):
+        generate(m, params, text, image, jax.random.PRNGKey(1), text_mask=mask, repeat=0)
 
 
 def test_guidance_scale_one_is_conditional_and_zero_is_unconditional():

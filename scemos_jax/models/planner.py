@@ -233,6 +233,19 @@ def _attention_weights(q, k, mask):
     return jax.nn.softmax(s, axis=-1)
 
 
+def _one_query_attention(q, k, v, mask):
+    """Attention of one query per row, q [B, 1, H, D], over k/v [B, Lk, H, D] (mask [B, 1, Lk]): the output
+    [B, 1, H, D] in v's dtype. The same as :func:`_attention_weights` then the value product, written as
+    elementwise products and reductions so that XLA reads the cache where it lies: the batched dots of the
+    general path transpose (copy) the whole cache every step, which costs more than the step's other work when
+    the cache holds many rows (sampled candidates)."""
+    scale = 1.0 / np.sqrt(q.shape[-1])
+    s = jnp.sum(q.astype(jnp.float32) * k.astype(jnp.float32), axis=-1) * scale  # [B, Lk, H]
+    s = jnp.where(mask[:, 0, :, None], s, _NEG)
+    w = jax.nn.softmax(s, axis=1)
+    return jnp.sum(w[..., None] * v.astype(jnp.float32), axis=1, keepdims=True).astype(v.dtype)
+
+
 class SelfAttention(nn.Module):
     num_heads: int
     width: int
@@ -255,6 +268,8 @@ class SelfAttention(nn.Module):
             ck, cv, index = cache
             k = jax.lax.dynamic_update_slice_in_dim(ck, k, index, axis=1)
             v = jax.lax.dynamic_update_slice_in_dim(cv, v, index, axis=1)
+            if x.shape[1] == 1:  # one query (a decoding step): multiply-reduce over the cache in its own layout
+                return self.out(_one_query_attention(q, k, v, mask)), (k, v)
         w = _attention_weights(q, k, mask)
         w = self.drop(w, deterministic=deterministic).astype(v.dtype)
         o = jnp.einsum("bhqk,bkhd->bqhd", w, v)
@@ -606,7 +621,8 @@ class Plan(NamedTuple):
 def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, num_tokens: int | None = None,
              guidance_scale: float | None = None, temperature: float = 1.0, top_k: int | None = None,
              greedy: bool = True, allow_end: bool = True, uncond: str = "all",
-             return_logits: bool = False, prefix_tokens=None, goal=None) -> Plan:  # fmt: skip
+             return_logits: bool = False, prefix_tokens=None, goal=None, repeat: int = 1,
+             trim_text: bool = True) -> Plan:  # fmt: skip
     """Samples motion tokens autoregressively with a KV cache (one compiled program per shape).
 
     Args:
@@ -626,6 +642,13 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
         after them (continuing a motion from its last tokens); m is traced, so it does not recompile.
       goal: (``goal_input`` planners) [B, 2] body-frame metres fed to the decoder instead of the view head's
         prediction -- a diagnostic (the true target: how well the decoder walks to a goal it is told).
+      repeat: plans each input row this many times (output rows ``b * repeat`` to ``b * repeat + repeat - 1``
+        from input row ``b``; ``prefix_tokens`` and ``goal`` are per input row). The conditioning, the goal head
+        and the prefix's keys and values are computed once per input row and shared; sampled rows differ.
+      trim_text: (token text) drops the text slots after the last valid one of every row before the prefix,
+        keeping a power of two of them (at least 8, so that few shapes compile). Exact: a masked slot is never
+        attended, so the plan is the same as with every slot (equal tokens, logits to float32 rounding), and
+        the prefill runs on fewer slots. False keeps them all (a baseline; inside ``jax.jit`` nothing is trimmed).
     """
     cfg = model.cfg
     num_tokens = cfg.max_tokens if num_tokens is None else int(num_tokens)
@@ -635,11 +658,16 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
         raise ValueError(f"generate: uncond must be one of {UNCOND_MODES}, got {uncond!r}")
     if top_k is not None and not 1 <= top_k <= cfg.vocab_size:
         raise ValueError(f"generate: top_k must be in [1, {cfg.vocab_size}], got {top_k}")
+    if int(repeat) < 1:
+        raise ValueError(f"generate: repeat must be >= 1, got {repeat}")
     text, image = jnp.asarray(text), jnp.asarray(image)
     if cfg.text_input == "tokens" and text_mask is None:
         raise ValueError("generate: text_mask is required with text_input='tokens'")
     text_mask = jnp.ones(text.shape[:1], bool) if text_mask is None else jnp.asarray(text_mask, bool)
     check_text(cfg, text, text_mask if cfg.text_input == "tokens" else None, image, "generate")
+    if trim_text and cfg.text_input == "tokens" and not isinstance(text_mask, jax.core.Tracer):
+        s = text_slots(np.asarray(text_mask))
+        text, text_mask = text[:, :s], text_mask[:, :s]
     variables = params if "params" in params else {"params": params}
     guided = guidance_scale is not None
     scale = jnp.asarray(1.0 if guidance_scale is None else guidance_scale, jnp.float32)
@@ -657,16 +685,26 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
     return _planner_decode(
         model, variables, text, text_mask, image, key, scale, jnp.asarray(temperature, jnp.float32), forced,
         n_forced, goal, num_tokens=num_tokens, guided=guided, uncond=uncond, top_k=top_k, greedy=greedy,
-        allow_end=allow_end, return_logits=return_logits,
+        allow_end=allow_end, return_logits=return_logits, repeat=int(repeat),
     )  # fmt: skip
+
+
+def text_slots(text_mask: np.ndarray, least: int = 8) -> int:
+    """How many leading text slots :func:`generate` keeps of ``text_mask`` [B, S]: the smallest power of two (at
+    least ``least``, at most S) that holds every row's last valid slot."""
+    s = text_mask.shape[1]
+    valid = np.flatnonzero(np.any(text_mask, axis=0))
+    need = int(valid[-1]) + 1 if valid.size else 1
+    return min(s, max(least, 1 << (need - 1).bit_length()))
 
 
 @partial(
     jax.jit,
-    static_argnames=("model", "num_tokens", "guided", "uncond", "top_k", "greedy", "allow_end", "return_logits"),
-)
+    static_argnames=("model", "num_tokens", "guided", "uncond", "top_k", "greedy", "allow_end", "return_logits",
+                     "repeat"),
+)  # fmt: skip
 def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, forced, n_forced, goal, *,
-                    num_tokens, guided, uncond, top_k, greedy, allow_end, return_logits):  # fmt: skip
+                    num_tokens, guided, uncond, top_k, greedy, allow_end, return_logits, repeat):  # fmt: skip
     cfg = model.cfg
     b = image.shape[0]
     if guided:  # rows [0, B): conditional, [B, 2B): unconditional
@@ -681,7 +719,16 @@ def _planner_decode(model, variables, text, text_mask, image, key, scale, temper
     tm = text_mask if cfg.text_input == "tokens" else None
     cond = model.apply(variables, text, tm, image, drop_text, drop_image, goal, method=MotionPlanner.condition)
     prefix_kv = model.apply(variables, cond, method=MotionPlanner.prefill)
-    rows = image.shape[0]
+    if repeat > 1:  # share the conditioning: [G * B, ...] -> [G * B * repeat, ...], each row `repeat` times
+        groups = 2 if guided else 1
+
+        def rep(a):
+            return jnp.repeat(a.reshape(groups, b, *a.shape[1:]), repeat, axis=1).reshape(-1, *a.shape[1:])
+
+        cond, prefix_kv = jax.tree.map(rep, (cond, prefix_kv))
+        forced = jnp.repeat(forced, repeat, axis=0)
+        b *= repeat
+    rows = cond.prefix.shape[0]
     head = cfg.width // cfg.num_heads
     empty = jnp.zeros((rows, num_tokens, cfg.num_heads, head), jnp.dtype(cfg.dtype))
     cache = tuple((jnp.concatenate([k, empty], axis=1), jnp.concatenate([v, empty], axis=1)) for k, v in prefix_kv)
