@@ -14,6 +14,7 @@ from scemos_jax.demo import SIZES as DEMO_SIZES
 
 DEFAULT_REFINE = "horizontal"  # = scemos_jax.generation.DEFAULT_REFINE (here so that --help stays instant)
 SELECTIONS = ("scene", "goal")  # = scemos_jax.generation.SELECTIONS
+GOAL_READOUTS = ("mode", "mean")  # = scemos_jax.generation.GOAL_READOUTS
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -190,6 +191,7 @@ def cmd_eval_generation(args) -> int:
         name=args.name,
         progress=not args.no_progress, oracle=args.oracle_tokens, oracle_goal=args.oracle_goal,
         candidates=args.candidates, select=args.select, max_candidates=args.max_candidates,
+        goal_readout=args.goal_readout, temperature=args.temperature,
     )  # fmt: skip
 
 
@@ -205,6 +207,7 @@ def cmd_generate(args) -> int:
         guidance=args.guidance, temperature=args.temperature, top_k=args.top_k, greedy=not args.sample,
         image_encoder=args.image_encoder, text_encoder=args.text_encoder, tokenizer=args.tokenizer,
         candidates=args.candidates, select=args.select, max_candidates=args.max_candidates,
+        goal_readout=args.goal_readout,
     )  # fmt: skip
 
 
@@ -235,6 +238,12 @@ def _candidate_args(q: argparse.ArgumentParser) -> None:
     q.add_argument("--max-candidates", type=int, default=None, metavar="M",
                    help="with --candidates N: draw N more plans at a time while the best still leaves the floor or "
                         "enters furniture, up to M in all")  # fmt: skip
+    q.add_argument("--temperature", type=float, default=1.0,
+                   help="sampling temperature of the sampled plans (--sample, and the candidates after the greedy "
+                        "one)")  # fmt: skip
+    q.add_argument("--goal-readout", default="mode", choices=GOAL_READOUTS,
+                   help="where the view goal head's attention puts the target: the mode nearest its mean (fed to "
+                        "the planner and to --select goal) or the mean itself")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -413,7 +422,6 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--guidance", type=float, default=2.0, help="classifier-free guidance scale (1: conditional)")
     q.add_argument("--sample", action="store_true", help="sample tokens instead of argmax (the paper)")
-    q.add_argument("--temperature", type=float, default=1.0)
     q.add_argument("--top-k", type=int, default=None)
     _candidate_args(q)
     q.add_argument("--image-encoder", type=Path, default=None, help="the DINOv2 ONNX file the run was trained with")

@@ -54,6 +54,8 @@ class DemoConfig:
     candidates: int = 1  # plans per segment at generation, the best kept (Generator.generate)
     max_candidates: int = 0  # more rounds of `candidates` plans while the best violates, up to this many (0: none)
     select: str = "scene"  # what picks the best plan: "scene" violations, or "goal" also the goal head's target
+    temperature: float = 1.0  # sampling temperature of the candidates after the greedy plan
+    goal_readout: str = "mode"  # where the goal head's attention puts the target (generation.GOAL_READOUTS)
     # grounding examples for the view goal head (scemos data grounding): rooms x views per room (0: none)
     grounding_rooms: int = 0
     grounding_views: int = 10
@@ -256,13 +258,15 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     # an evaluation of an earlier planner checkpoint (e.g. before its goal head was tuned) or with other
     # generation settings is redone
     want = {"planner_step": resolve_step(run / "planner", "planner"), "candidates": cfg.candidates,
-            "max_candidates": cfg.max_candidates or None, "select": cfg.select}  # fmt: skip
+            "max_candidates": cfg.max_candidates or None, "select": cfg.select, "goal_readout": cfg.goal_readout,
+            "temperature": cfg.temperature}  # fmt: skip
     for heading in ("gt", "random"):
         path = out / "eval" / f"{heading}.json"
         if not _is_current(path, want):
             rec = timed(f"eval_generation_{heading}", lambda h=heading: evaluate_generation(
                 run, ev_dir, samples=cfg.eval_samples or None, seed=cfg.seed, heading=h, name="demo",
-                candidates=cfg.candidates, max_candidates=cfg.max_candidates or None, select=cfg.select))  # fmt: skip
+                candidates=cfg.candidates, max_candidates=cfg.max_candidates or None, select=cfg.select,
+                goal_readout=cfg.goal_readout, temperature=cfg.temperature))  # fmt: skip
             write_json(path, rec)
         report["evaluation"][heading] = json.loads(path.read_text())
         m = report["evaluation"][heading]["metrics"]
@@ -280,7 +284,8 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     for k, (prompt, obj) in enumerate(_prompts(ds, test_scene, rng, cfg.prompts)):
         t = time.perf_counter()
         result, sc = gen.generate(test_scene, prompt, segments=2, seed=cfg.seed + k, candidates=cfg.candidates,
-                                  max_candidates=cfg.max_candidates or None, select=cfg.select)  # fmt: skip
+                                  max_candidates=cfg.max_candidates or None, select=cfg.select,
+                                  goal_readout=cfg.goal_readout, temperature=cfg.temperature)  # fmt: skip
         files = result.save(out / "generated" / f"{k}", sc)
         end = result.positions[-1, 0, [0, 2]]
         start = result.positions[0, 0, [0, 2]]
@@ -350,17 +355,20 @@ _RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600,
 _GROUND = dict(_RECIPE, goal_head="view", goal_input=True, grounding_rooms=240)
 SIZES = {
     # from true / random headings: goal accuracy 0.211 / 0.053 and scene violations 0.0001 / 0.0002 of the frames
-    # with the goal head on the 16 x 16 patches (12.0 min), against 0.105 / 0.105 and 0.001 / 0.001 on the 7 x 7
-    # ones and 0.000 / 0.105 and 0.120 / 0.120 for "demo-plain" (19 annotations; experiments/generation/README.md)
+    # with the goal head on the 16 x 16 patches (12.0 min), 0.211 / 0.105 and 0.001 / 0.003 read at its mode with
+    # candidates at temperature 1.6, against 0.105 / 0.105 and 0.001 / 0.001 on the 7 x 7 ones and 0.000 / 0.105 and
+    # 0.120 / 0.120 for "demo-plain" (19 annotations; experiments/generation/README.md)
     "demo": DemoConfig(**_LEVERS, planner_steps=400, grounding_rooms=60, candidates=4, max_candidates=16,
-                       image_encoder="dinov2-imgfocus+g16"),
+                       image_encoder="dinov2-imgfocus+g16", temperature=1.6),
     "demo-plain": DemoConfig(),
-    # on the 60-room world (--rooms 60), from true / random headings: goal accuracy 0.613 / 0.423 and scene
-    # violations 0.010 / 0.011 of the frames with the goal head on the 16 x 16 grid (dinov2-imgfocus+g16), against
+    # on the 60-room world (--rooms 60), from true / random headings: goal accuracy 0.613 / 0.568 and scene
+    # violations 0.013 / 0.016 of the frames with the goal head on the 16 x 16 grid (dinov2-imgfocus+g16) read at its
+    # mode and candidates at temperature 1.6 (0.613 / 0.423 and 0.010 / 0.011 with its mean at temperature 1), against
     # 0.468 / 0.351 and 0.011 / 0.004 on the 7 x 7 patches, and 0.234 / 0.135 before the goal-head step and goal
     # selection; on 24 rooms before all three 0.273 / 0.295 and 0.018 / 0.019 (experiments/generation/README.md)
     "cpu": DemoConfig(**dict(_RECIPE, **_LEVERS), grounding_rooms=240, candidates=8, max_candidates=32,
-                      goal_tune_steps=3000, goal_tune_rooms=480, select="goal", image_encoder="dinov2-imgfocus+g16"),
+                      goal_tune_steps=3000, goal_tune_rooms=480, select="goal", image_encoder="dinov2-imgfocus+g16",
+                      temperature=1.6),
     # the token goal head: goal accuracy 0.159 against 0.114 without it (true headings)
     "cpu-goal": DemoConfig(**_RECIPE),
     # the view goal head, 240 rooms of grounding examples and the goal fed to the decoder as one prefix slot

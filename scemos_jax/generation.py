@@ -4,7 +4,8 @@ For each 80-frame segment:
 1. render the bird's-eye view of the scene for the character's current position (scemos_jax/scene/bev.py)
    and encode it with the frozen image encoder, plus the pose channels (scemos_jax/data/planner_data.py);
 2. plan the segment's motion tokens with the planner from the text and image features (greedy argmax as the
-   paper, or temperature/top-k sampling; classifier-free guidance scale);
+   paper, or temperature/top-k sampling; classifier-free guidance scale); a goal-input planner with a view goal
+   head is fed the point where that head's attention peaks nearest its mean (``goal_readout="mode"``), not the mean;
 3. decode the tokens *causally*, token by token: token i's heightmap is sampled where the body stands at the
    last frame of token i-1, decoded from the tokens so far (token 0: at the segment's start). This runs as one
    jitted ``lax.scan`` on the device that decodes each token once, carrying the decoder's convolution states
@@ -56,6 +57,11 @@ DEFAULT_REFINE = "horizontal"
 VIOLATION_WEIGHT_M = 4.0
 GOAL_SLACK_M = 0.5
 SELECTIONS = ("scene", "goal")  # what candidate selection scores: scene violations alone, or also the goal
+# where the view goal head's attention puts the target: "mode", the mean shift (radius GOAL_MODE_RADIUS_M) from its
+# attention-weighted mean to the mass nearest it, fed to the planner and to candidate selection; "mean", the
+# attention-weighted mean itself (what training fits, and what the planner computes for itself)
+GOAL_READOUTS = ("mode", "mean")
+GOAL_MODE_RADIUS_M = 1.0
 
 
 class GenerationError(ValueError):
@@ -402,13 +408,17 @@ class Generator:
         )  # fmt: skip
         return np.asarray(plan.tokens)
 
-    def predicted_goal(self, text_features, image) -> np.ndarray | None:
-        """[2] body-frame (x, z) metres where the goal head puts the target (None without a view goal head)."""
+    def predicted_goal(self, text_features, image, readout: str = "mode") -> np.ndarray | None:
+        """[2] body-frame (x, z) metres where the goal head puts the target (None without a view goal head);
+        ``readout``: one of GOAL_READOUTS."""
         cfg = self.plan_stage.cfg
         if cfg.goal_head != "view" or cfg.goal_weight <= 0:  # (goal_input needs both)
             return None
+        if readout not in GOAL_READOUTS:
+            raise GenerationError(f"goal_readout must be one of {GOAL_READOUTS}, got {readout!r}")
         text, mask = self._text(text_features)
-        goal, _ = self._goal_fn(self.plan_state.params, text, mask, jnp.asarray(image, jnp.float32))
+        radius = GOAL_MODE_RADIUS_M if readout == "mode" else None
+        goal, _ = self._goal_fn(self.plan_state.params, text, mask, jnp.asarray(image, jnp.float32), radius)
         return np.asarray(goal)[0]
 
     @functools.cached_property
@@ -416,7 +426,11 @@ class Generator:
         from scemos_jax.models.planner import MotionPlanner
 
         model = self.plan_stage.model
-        return jax.jit(lambda p, t, m, i: model.apply({"params": p}, t, m, i, method=MotionPlanner.predict_goal))
+
+        def goal(p, t, m, i, radius):
+            return model.apply({"params": p}, t, m, i, radius, method=MotionPlanner.predict_goal)
+
+        return jax.jit(goal, static_argnums=4)
 
     def generate(
         self,
@@ -438,6 +452,7 @@ class Generator:
         candidates: int = 1,
         select: str = "scene",
         max_candidates: int | None = None,
+        goal_readout: str = "mode",
     ) -> tuple[GenerationResult, Scene]:
         """Generates ``segments`` segments for ``text`` in ``scene`` (a scene id, a mesh file, or a :class:`Scene`
         already loaded with :func:`load_scene`) from ``start`` = (x, z, heading).
@@ -454,7 +469,9 @@ class Generator:
         decoder's), True / "all" the whole root trajectory, False keeps the decoder's. ``tokens`` [segments, n]
         replaces the planner's tokens (a diagnostic: the evaluation's ground-truth-token oracle); ``goal_at``
         (world x, z) replaces the goal head's target for planners that take a goal (a diagnostic: the
-        evaluation's true-goal oracle). ``candidates`` > 1: each segment plans the greedy sequence and
+        evaluation's true-goal oracle). ``goal_readout`` (GOAL_READOUTS): how the view goal head's attention
+        becomes its target; with "mode" that target is fed to the planner in place of its own attention-weighted
+        mean. ``candidates`` > 1: each segment plans the greedy sequence and
         ``candidates - 1`` sampled ones (``temperature``, ``top_k``), decodes them in one batch and keeps the best
         by :func:`candidate_scores`: ``select="scene"`` by scene violations alone, ``"goal"`` also by the distance
         to the goal head's target (or to ``goal_at``). ``max_candidates`` (> ``candidates``): while a segment's best
@@ -476,6 +493,8 @@ class Generator:
                                   f"{max_candidates}")  # fmt: skip
         if select not in SELECTIONS:
             raise GenerationError(f"select must be one of {SELECTIONS}, got {select!r}")
+        if goal_readout not in GOAL_READOUTS:
+            raise GenerationError(f"goal_readout must be one of {GOAL_READOUTS}, got {goal_readout!r}")
         if refine not in (False, True, "all", "horizontal"):
             raise GenerationError(f"refine must be True, False, 'all' or 'horizontal', got {refine!r}")
         sc = scene if isinstance(scene, Scene) else load_scene(scene, self.dataset, self.raster_cell)
@@ -510,7 +529,9 @@ class Generator:
             told = None
             if goal_at is not None:  # the world point in this segment's body frame
                 told = R.rotate_y(np.array([goal_at[0] - x, 0.0, goal_at[1] - z]), -h)[None, [0, 2]]
-            body_goal = self.predicted_goal(text_f, image)
+            body_goal = self.predicted_goal(text_f, image, goal_readout)
+            if told is None and body_goal is not None and goal_readout == "mode" and self.plan_stage.cfg.goal_input:
+                told = body_goal[None]
             if body_goal is None:
                 goals.append((np.nan, np.nan))
             else:
@@ -608,7 +629,7 @@ class Generator:
 
 def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guidance=2.0, temperature=1.0,
                   top_k=None, greedy=True, image_encoder=None, text_encoder=None, tokenizer=None,
-                  candidates=1, select="scene", max_candidates=None) -> int:  # fmt: skip
+                  candidates=1, select="scene", max_candidates=None, goal_readout="mode") -> int:  # fmt: skip
     """What ``scemos generate`` runs; prints the written files and per-stage timings."""
     from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
 
@@ -619,7 +640,7 @@ def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guid
     )
     result, sc = gen.generate(scene, text, start=start, segments=segments, seed=seed, guidance=guidance,
                               temperature=temperature, top_k=top_k, greedy=greedy, candidates=candidates,
-                              select=select, max_candidates=max_candidates)  # fmt: skip
+                              select=select, max_candidates=max_candidates, goal_readout=goal_readout)  # fmt: skip
     files = result.save(out, sc)
     print(f"generated {len(result.positions)} frames for {result.text!r} in {result.scene}")
     for k, v in files.items():

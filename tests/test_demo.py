@@ -7,7 +7,7 @@ import pytest
 
 from scemos_jax.config import load_config
 from scemos_jax.demo import PLANNER_FIELDS, SIZES, _exp
-from scemos_jax.generation import SELECTIONS
+from scemos_jax.generation import GOAL_READOUTS, SELECTIONS
 from scemos_jax.models.planner import PlannerConfig
 from scemos_jax.scene.bev import VIEWS
 
@@ -28,6 +28,7 @@ def test_demo_sizes_name_configs_that_build(size, tmp_path, monkeypatch):
     # the goal head is tuned on the grounding rooms (and more), and the goal selection needs a view goal head
     assert not cfg.goal_tune_steps or cfg.grounding_rooms
     assert cfg.select in SELECTIONS and (cfg.select == "scene" or cfg.goal_head == "view")
+    assert cfg.goal_readout in GOAL_READOUTS and cfg.temperature > 0
     assert dataclasses.replace(cfg, seed=3).seed == 3
 
 

@@ -154,31 +154,37 @@ def test_tiny_planner_trains_the_view_head_on_grounding_examples(world, ground_r
 
 def test_generation_reports_the_goal_head_and_takes_a_told_goal(world, ground_run):
     """Each segment records where the goal head put the target (world x, z: the start plus the body-frame
-    prediction turned by the heading); ``goal_at`` replaces it in the decoder; the evaluation's --oracle-goal
-    and goal_head_error_m."""
-    from scemos_jax.generation import Generator
+    prediction turned by the heading): by default the attention's mode, which the planner is then fed (the same
+    plan as telling it that point with ``goal_at``), or with ``goal_readout="mean"`` the attention-weighted mean
+    the planner computes for itself; ``goal_at`` replaces it in the decoder (the evaluation's --oracle-goal)."""
+    from scemos_jax.data.planner_data import image_input
+    from scemos_jax.generation import GOAL_MODE_RADIUS_M, GenerationError, Generator
     from scemos_jax.models.planner import MotionPlanner
     from scemos_jax.rotations import rotate_y
 
     gen = Generator.load(ground_run)
     scene = world["ds"].scenes[0].id
     result, _ = gen.generate(scene, "walk to the chair", start=None, segments=2, seed=0)
+    mean, _ = gen.generate(scene, "walk to the chair", start=tuple(result.starts[0]), seed=0, goal_readout="mean")
     assert result.goals.shape == (2, 2) and np.isfinite(result.goals).all()
     x, z, h = result.starts[0]
-    feats = gen.image_encoder.encode(result.bev[0][None])
-    from scemos_jax.data.planner_data import image_input
-
-    image = image_input(feats, np.array([[0.0, 1.0, 0.0, 0.0]], np.float32))
+    image = image_input(gen.image_encoder.encode(result.bev[0][None]), np.array([[0.0, 1.0, 0.0, 0.0]], np.float32))
     tf = gen.text_encoder.encode(["walk to the chair"])
-    body, _ = gen.plan_stage.model.apply({"params": gen.plan_state.params}, tf.tokens, tf.mask, image,
-                                         method=MotionPlanner.predict_goal)  # fmt: skip
-    w = rotate_y(np.array([float(body[0, 0]), 0.0, float(body[0, 1])]), float(h))
-    np.testing.assert_allclose(result.goals[0], [x + w[0], z + w[2]], atol=1e-3)
-    told, _ = gen.generate(scene, "walk to the chair", start=tuple(result.starts[0]), segments=1, seed=0,
-                           goal_at=(x + 3.0, z))  # fmt: skip
-    same, _ = gen.generate(scene, "walk to the chair", start=tuple(result.starts[0]), segments=1, seed=0)
+    for got, radius in ((result, GOAL_MODE_RADIUS_M), (mean, None)):
+        body, _ = gen.plan_stage.model.apply({"params": gen.plan_state.params}, tf.tokens, tf.mask, image, radius,
+                                             method=MotionPlanner.predict_goal)  # fmt: skip
+        w = rotate_y(np.array([float(body[0, 0]), 0.0, float(body[0, 1])]), float(h))
+        np.testing.assert_allclose(got.goals[0], [x + w[0], z + w[2]], atol=1e-3)
+    start = tuple(result.starts[0])
+    fed, _ = gen.generate(scene, "walk to the chair", start=start, seed=0, goal_readout="mean",
+                          goal_at=tuple(result.goals[0]))  # fmt: skip
+    np.testing.assert_array_equal(fed.tokens[0], result.tokens[0])
+    told, _ = gen.generate(scene, "walk to the chair", start=start, segments=1, seed=0, goal_at=(x + 3.0, z))
+    same, _ = gen.generate(scene, "walk to the chair", start=start, segments=1, seed=0)
     np.testing.assert_array_equal(same.tokens[0], result.tokens[0])
     assert told.positions.shape == same.positions.shape
+    with pytest.raises(GenerationError, match="goal_readout"):
+        gen.generate(scene, "walk to the chair", start=start, goal_readout="peak")
 
 
 def test_cli_writes_a_grounding_file(tmp_path, capsys):

@@ -226,6 +226,27 @@ def test_resume_with_another_config_names_the_keys(ds, tmp_path):
         run(ds, tmp_path, 4, stage=other, config=tiny_config(steps=4))
 
 
+def test_resume_from_another_directory_names_the_same_folders(ds, tmp_path, monkeypatch):
+    """A run started with a relative data path resumes from another working directory given the absolute path
+    of the same folder (paths.json resolves the saved one); another folder is still a different config."""
+    for d in ("data", "other", "elsewhere"):
+        (tmp_path / d).mkdir()
+    monkeypatch.chdir(tmp_path)
+    work = tmp_path / "work"
+    first = tiny_config(steps=2)
+    first.data.path = "data"
+    run(ds, work, 2, config=first)
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    same = tiny_config(steps=4)
+    same.data.path = str(tmp_path / "data")
+    _, res, _ = run(ds, work, 4, config=same)
+    assert res.step == 4 and res.status == "completed"
+    other = tiny_config(steps=6)
+    other.data.path = str(tmp_path / "other")
+    with pytest.raises(ResumeError, match=r"data\.path"):
+        run(ds, work, 6, config=other)
+
+
 def test_train_main_starts_and_resumes_from_the_saved_config(ds, tmp_path):
     exp = tmp_path / "exp.py"
     exp.write_text(

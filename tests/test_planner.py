@@ -501,6 +501,31 @@ def test_view_to_body_inverts_the_pose_channels():
     np.testing.assert_allclose(np.asarray(got), want, atol=1e-5)
 
 
+
+def test_attention_mode_moves_from_the_mean_to_the_nearest_mass():
+    """attention_mode: attention split 0.6 / 0.4 over two objects 2 m apart reads out at the larger one (the
+    soft mean lies between them, on neither); attention within the radius of its mean reads out at the mean;
+    a start with no weight within reach stays."""
+    from scemos_jax.models.planner import attention_mode, ego_patch_floor_xz
+
+    table = jnp.asarray(ego_patch_floor_xz(16))  # patches 0.72 m apart
+    pos = np.asarray(table)
+    a, b = (int(np.argmin(np.linalg.norm(pos - [x, 1.0], axis=1))) for x in (-1.0, 1.0))
+    nb = int(np.argsort(np.linalg.norm(pos - pos[a], axis=1))[1])  # a's neighbour
+    att = np.zeros((2, 256), np.float32)
+    att[0, [a, b]] = [0.6, 0.4]
+    att[1, [a, nb]] = [0.7, 0.3]  # one object over two patches
+    att = jnp.asarray(att)
+    soft = np.asarray(att @ table)
+    assert np.linalg.norm(soft[0] - pos[a]) < 1.0 < np.linalg.norm(soft[0] - pos[b])  # the premise
+    assert min(np.linalg.norm(soft[0] - pos[a]), np.linalg.norm(soft[0] - pos[b])) > 0.5  # on neither
+    got = np.asarray(attention_mode(att, table, jnp.asarray(soft), 1.0))
+    np.testing.assert_allclose(got[0], pos[a], atol=1e-5)
+    np.testing.assert_allclose(got[1], soft[1], atol=1e-5)
+    far = jnp.asarray([[9.0, 9.0]] * 2, jnp.float32)
+    np.testing.assert_array_equal(np.asarray(attention_mode(att, table, far, 1.0)), np.asarray(far))
+
+
 def _ground_batch(cfg, n=32, seed=0):
     """Images whose patch under the goal's floor point carries a marker feature, texts that are noise: the
     head must find the marked patch (rows get the identity pose)."""

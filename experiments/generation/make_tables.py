@@ -4,7 +4,8 @@
 
 Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
 ``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]), ``curve-*.json`` (curves.py) and
-``teacher-forced-*.json`` (teacher_forced.py), ``sweep-*.json`` (evaluations at other guidance scales)
+``teacher-forced-*.json`` (teacher_forced.py), ``sweep-*.json`` (evaluations at other guidance scales),
+``goal-readouts-*.json`` (goal_readouts.py), ``goal-sweep-*.json`` (goal_sweep.py),
 ``recipe-cpu[-goal|-goal4]-<gt|random>.json`` (``scemos demo --size cpu-goal --goal-weight 0|1|4``),
 ``recipe-cpu-every*`` (the planner's goal in every token, token corruption, the best of N plans; the last is
 ``scemos demo --size cpu``) and
@@ -63,6 +64,8 @@ RECIPES = (
 BIG_WORLD = "demo-cpu-rooms60"
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
 BIG_WORLD_ROWS = (
+    ("the same run before the goal read-out and the candidates' temperature: the goal head's attention-weighted "
+     "mean, candidates at temperature 1", "recipe60-mean-t1"),
     ("the recipe before the 16 x 16 grid: its goal head on the 7 x 7 patches (`image_encoder=None`, "
      "`demo-cpu-rooms60-g7.json`)", "recipe60-g7"),
     ("that 7 x 7 run before `scemos tune goal-head`: its planner's own goal head, the best of 8 up to 32 by "
@@ -89,6 +92,7 @@ SUMMARY = (
 )
 SUMMARY_START, SUMMARY_END = "<!-- generation-summary:start -->", "<!-- generation-summary:end -->"
 DEMO_START, DEMO_END = "<!-- demo-runs:start -->", "<!-- demo-runs:end -->"
+BEFORE_FIELDS = {"goal_readout": "mean"}  # DemoConfig fields whose default differs from what ran before they existed
 
 
 def _load(path: Path):
@@ -208,6 +212,42 @@ def tables(results: Path) -> str:
                        f"({r['best_step']}) | " + " | ".join([*cells("grounding"), *cells("windows")])
                        + f" | {r['seconds']:.0f} |")  # fmt: skip
         out.append("")
+    readouts = [_load(p) for p in sorted(results.glob("goal-readouts-*.json"))]
+    if readouts:
+        out.append("**Reading the goal head's attention** (`goal_readouts.py`: at each annotation's start, the "
+                   "fraction of the annotations with a target whose read-out lies within 0.5 m of the target's "
+                   "centre, all / those that must move, and the mean error; the planner's own read-out is the "
+                   "mean):")  # fmt: skip
+        out.append("")
+        names = list(readouts[0]["readouts"])
+        out.append("| run | split | starts | annotations (must move) | " + " | ".join(names) + " |")
+        out.append("|---|---|---|---|" + "---|" * len(names))
+        for r in readouts:
+            cells = [f"{v['within_0.5m']:.3f} / {v['within_0.5m_moving']:.3f} ({v['mean_m']:.2f} m)"
+                     for v in r["readouts"].values()]  # fmt: skip
+            out.append(f"| {Path(r['run']).parent.name} | {r['split']} | {r['heading']} | {r['annotations']} "
+                       f"({r['moving']}) | " + " | ".join(cells) + " |")  # fmt: skip
+        out.append("")
+    goal_sweep = sorted((_load(p) for p in results.glob("goal-sweep-*.json")),
+                        key=lambda r: (r["run"], r["split"] != "val", bool(r.get("all_annotations")), r["oracle_goal"],
+                                       *(str(v) for v in r["settings"].values()), r["violation_weight_m"]))  # fmt: skip
+    if goal_sweep:
+        out.append("**Generation settings** (`goal_sweep.py`: generated as `scemos eval generation --select goal` "
+                   "does for the annotations that must move, or all; goal accuracy of those that must move, scene "
+                   "violations of those generated; chosen on val):")  # fmt: skip
+        out.append("")
+        out.append("| run | split | starts | annotations | goal read-out | temperature | guidance | plans (up to) "
+                   "| violation weight (m) | goal acc. | violations | goal head within 0.5 m | seconds |")  # fmt: skip
+        out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in goal_sweep:
+            st = r["settings"]
+            readout = "true goal (diagnostic)" if r["oracle_goal"] else st["goal_readout"]
+            who = "all" if r.get("all_annotations") else "must move"
+            out.append(f"| {Path(r['run']).parent.name} | {r['split']} | {r['heading']} | {who} | {readout} | "
+                       f"{st['temperature']:g} | {st['guidance']:g} | {st['candidates']} ({st['max_candidates']}) | "
+                       f"{r['violation_weight_m']:g} | {r['goal_accuracy']:.3f} ({r['reached']} / {r['samples']}) | "
+                       f"{r['scene_violations']:.4f} | {r['head_within_0.5m']:.3f} | {r['seconds']:.0f} |")  # fmt: skip
+        out.append("")
     sweep = sorted((_load(p) for p in results.glob("sweep-*.json")), key=lambda r: (r["name"], r["guidance"]))
     if sweep:
         out.append("**Guidance scale** (`scemos eval generation --guidance S`, greedy decoding):")
@@ -308,15 +348,17 @@ def closest_size(config: dict) -> tuple[str, dict]:
 
     from scemos_jax.demo import SIZES, DemoConfig
 
-    # a report written before a field existed ran as that field's default
-    config = {**dataclasses.asdict(DemoConfig()), **config}
+    # a report written before a field existed ran as that field's default, or as BEFORE_FIELDS says where the
+    # field's default is not what ran before it existed
+    config = {**dataclasses.asdict(DemoConfig()), **BEFORE_FIELDS, **config}
 
     def diff(name):
         size = dataclasses.asdict(SIZES[name])
-        return {k: v for k, v in config.items() if k != "seed" and size.get(k) != v}
+        return {k: v for k, v in config.items() if k != "seed" and size.get(k) != v
+                and (k != "goal_readout" or config["goal_head"] == "view")}  # fmt: skip
 
-    # the recipe's fields decide, not its image encoder (ties: the size defined first)
-    name = min(SIZES, key=lambda n: len(diff(n).keys() - {"image_encoder"}))
+    # the recipe's fields decide, not its image encoder or generation settings (ties: the size defined first)
+    name = min(SIZES, key=lambda n: len(diff(n).keys() - {"image_encoder", "temperature", "goal_readout"}))
     return name, diff(name)
 
 
@@ -366,7 +408,7 @@ def summary(results: Path) -> str:
         same = seed0["gt"] and drawn(r["evaluation"]["gt"]) == drawn(seed0["gt"])
         # the recipe as seed 0's rows ran it: before the goal-head step, plans picked by scene violations
         before_tune = not r["config"].get("goal_tune_steps") and r["config"].get("select", "scene") == "scene"
-        tune_fields = {"goal_tune_steps", "goal_tune_rooms", "select", "image_encoder"}
+        tune_fields = {"goal_tune_steps", "goal_tune_rooms", "select", "image_encoder", "goal_readout", "temperature"}
         if (r["config"]["seed"] and name == "cpu" and set(diff) <= {"candidates", "max_candidates", *tune_fields}
                 and before_tune and same):  # fmt: skip
             runs.append((r["config"]["seed"], {h: e["metrics"] for h, e in r["evaluation"].items()}))

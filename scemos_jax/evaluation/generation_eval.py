@@ -259,7 +259,8 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
                         seed: int = 0, heading: str = "gt", refine: bool | str = "horizontal", guidance: float = 2.0,
                         name: str | None = None, progress: bool = True, generator=None,
                         oracle: bool = False, oracle_goal: bool = False, candidates: int = 1,
-                        select: str = "scene", max_candidates: int | None = None) -> dict:  # fmt: skip
+                        select: str = "scene", max_candidates: int | None = None,
+                        goal_readout: str = "mode", temperature: float = 1.0) -> dict:  # fmt: skip
     """Generates for the split's annotations with the run in ``run`` and scores it (module docstring)."""
     from scemos_jax.generation import Generator
     from scemos_jax.training.evaluator_run import load_evaluator
@@ -282,7 +283,8 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         result, _ = gen.generate(scenes[s.scene].scene, ds.texts[s.text], start=s.pose, segments=s.segments,
                                  seed=seed + k, guidance=guidance, refine=refine, allow_inside=True,
                                  tokens=toks, goal_at=target if oracle_goal else None,
-                                 candidates=candidates, select=select, max_candidates=max_candidates)  # fmt: skip
+                                 candidates=candidates, select=select, max_candidates=max_candidates,
+                                 goal_readout=goal_readout, temperature=temperature)  # fmt: skip
         if target is not None and result.goals is not None and np.isfinite(result.goals[0]).all():
             head_err.append(float(np.linalg.norm(result.goals[0] - target)))
         gen_pos.append(np.asarray(result.positions, np.float64))
@@ -313,6 +315,8 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "candidates": int(candidates),
         "max_candidates": int(max_candidates or candidates),
         "select": select,
+        "goal_readout": goal_readout,
+        "temperature": temperature,
         "guidance": guidance,
         "seed": seed,
         "num_samples": len(todo),
@@ -370,12 +374,14 @@ def markdown_rows(record: dict, ground_truth: bool = True) -> str:
 
 def eval_generation_main(run, evaluator, out, *, split="test", samples=None, seed=0, heading="gt", refine="horizontal",
                          guidance=2.0, name=None, progress=True, oracle=False, oracle_goal=False,
-                         candidates=1, select="scene", max_candidates=None) -> int:  # fmt: skip
+                         candidates=1, select="scene", max_candidates=None, goal_readout="mode",
+                         temperature=1.0) -> int:  # fmt: skip
     """What ``scemos eval generation`` runs: writes ``out`` (JSON) and ``out`` with ``.md`` (the table rows)."""
     record = evaluate_generation(run, evaluator, split=split, samples=samples, seed=seed, heading=heading,
                                  refine=refine, guidance=guidance, name=name, progress=progress,
                                  oracle=oracle, oracle_goal=oracle_goal, candidates=candidates,
-                                 select=select, max_candidates=max_candidates)  # fmt: skip
+                                 select=select, max_candidates=max_candidates,
+                                 goal_readout=goal_readout, temperature=temperature)  # fmt: skip
     out = Path(out)
     fileio.write_json(out, record)
     table = markdown_header() + "\n" + markdown_rows(record) + "\n"

@@ -57,6 +57,7 @@ CONDITIONINGS = ("prefix", "concat")
 TEXT_INPUTS = ("tokens", "pooled")
 UNCOND_MODES = ("all", "text", "image")
 _NEG = -1e9  # masked attention score; exp() underflows to exactly 0 in float32
+GOAL_MODE_ITERS = 10  # mean-shift steps of attention_mode (radius 1 m, the 60-room CPU recipe's views: at most 8)
 GOAL_SCALE_M = 4.0  # the goal head predicts the target's body-frame (x, z) in units of this many metres
 GOAL_HEADS = ("token", "view")
 POSE_CHANNELS = 4  # the last channels of every image patch: the start pose in the view (data/planner_data.py)
@@ -318,6 +319,21 @@ def view_to_body(xz, pose):
     return jnp.stack([cs * x - sn * z, sn * x + cs * z], axis=-1)
 
 
+def attention_mode(att, table, start, radius: float, iters: int = GOAL_MODE_ITERS):
+    """Mean shift over the patch positions: from ``start`` [B, 2], ``iters`` times the attention-weighted mean of
+    the patches ``table`` [P, 2] within ``radius`` of the current point (``att`` [B, P]); a point with no weight
+    within reach stays. The soft read-out ``att @ table`` lands between two objects the attention splits
+    over; this one moves to the mass nearest it, and it equals the soft one where the attention lies within
+    ``radius`` of its mean."""
+
+    def step(m, _):
+        w = jnp.where(jnp.sum((table[None] - m[:, None]) ** 2, axis=-1) <= radius**2, att, 0.0)  # [B, P]
+        total = jnp.sum(w, axis=-1, keepdims=True)
+        return jnp.where(total > 0, (w @ table) / jnp.where(total > 0, total, 1.0), m), None
+
+    return jax.lax.scan(step, start, None, length=iters)[0]
+
+
 class GoalGrounding(nn.Module):
     """Where the text's target lies, from the text and the ego view alone (``PlannerConfig.goal_head="view"``).
 
@@ -333,7 +349,7 @@ class GoalGrounding(nn.Module):
     key_dim: int = 64
 
     @nn.compact
-    def __call__(self, text, text_mask, image):
+    def __call__(self, text, text_mask, image, mode_radius: float | None = None):
         c = self.cfg
         text = text.astype(jnp.float32)
         if text.ndim == 3:
@@ -346,7 +362,10 @@ class GoalGrounding(nn.Module):
         att = jax.nn.softmax(jnp.einsum("bd,bpd->bp", q, k) / np.sqrt(self.key_dim), axis=-1)
         grid = math.isqrt(c.goal_grid_patches)
         table = self.param("patch_xz", lambda _: jnp.asarray(ego_patch_floor_xz(grid)))
-        return view_to_body(att @ table, pose) / GOAL_SCALE_M, att
+        xz = att @ table
+        if mode_radius is not None:
+            xz = attention_mode(att, table, xz, mode_radius)
+        return view_to_body(xz, pose) / GOAL_SCALE_M, att
 
 
 def goal_features(goal):
@@ -412,9 +431,12 @@ class MotionPlanner(nn.Module):
 
     # -- conditioning
 
-    def predict_goal(self, text, text_mask, image):
-        """The goal head of a ``goal_head="view"`` planner: (goal [B, 2] body-frame metres, attention [B, P])."""
-        goal, att = self.grounding(text, text_mask, image)
+    def predict_goal(self, text, text_mask, image, mode_radius: float | None = None):
+        """The goal head of a ``goal_head="view"`` planner: (goal [B, 2] body-frame metres, attention [B, P]).
+        ``mode_radius`` (m): the point is the attention's mode nearest its mean (:func:`attention_mode`), not the
+        mean that training fits (the 60-room CPU recipe's unseen rooms from random headings, radius 1 m: within
+        0.5 m of the target's centre 0.80 / 0.82 of the val / test annotations against 0.73 / 0.74)."""
+        goal, att = self.grounding(text, text_mask, image, mode_radius)
         return goal * GOAL_SCALE_M, att
 
     def condition(self, text, text_mask, image, drop_text=None, drop_image=None, goal=None) -> Conditioning:

@@ -103,6 +103,20 @@ def relocate_paths(workdir: Path, config) -> None:
             node[name] = str((Path(workdir) / value).resolve())
 
 
+def _same_folder(workdir: Path, key: str, saved, now) -> bool:
+    """Whether a ``PATH_KEYS`` value of the saved config and the current one name the same existing folder: the
+    saved one as written, or (a relative path from another working directory, a moved run) as ``PATHS_FILE``
+    records it relative to ``workdir``."""
+    if key not in PATH_KEYS or not isinstance(saved, str) or not isinstance(now, str) or not Path(now).exists():
+        return False
+    rec = Path(workdir) / PATHS_FILE
+    rel = json.loads(rec.read_text()).get(key) if rec.exists() else None
+    for place in (Path(saved), None if rel is None else Path(workdir) / rel):
+        if place is not None and place.exists() and place.resolve() == Path(now).resolve():
+            return True
+    return False
+
+
 class NonFiniteError(FloatingPointError):
     """A metric became NaN or infinite at ``step``; ``metrics`` are the non-finite ones ({name: value}),
     ``last_checkpoint`` the latest (finite) step on disk, or None."""
@@ -327,7 +341,7 @@ class Trainer:
                 else:
                     saved, source = meta.get("config") or {}, f"{ckpt.directory} (step {latest} meta)"
                 diff = config_diff(saved, self.config, ignore=RESUMABLE_KEYS)
-                diff = {k: v for k, v in diff.items() if not _implicit(k, *v)}
+                diff = {k: v for k, v in diff.items() if not _implicit(k, *v) and not _same_folder(self.workdir, k, *v)}
                 if diff:
                     lines = "\n".join(
                         f"  {k}: {a!r} (saved) -> {b!r} (now)" for k, a, b in ((k, *v) for k, v in diff.items())
