@@ -64,6 +64,7 @@ RECIPES = (
 BIG_WORLD = "demo-cpu-rooms60"
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
 BIG_WORLD_ROWS = (
+    ("the same, up to 64 plans per segment instead of 32", "recipe60-m64"),
     ("the same run before the goal read-out and the candidates' temperature: the goal head's attention-weighted "
      "mean, candidates at temperature 1", "recipe60-mean-t1"),
     ("the recipe before the 16 x 16 grid: its goal head on the 7 x 7 patches (`image_encoder=None`, "
