@@ -27,13 +27,11 @@ from scemos_jax import fileio, generation
 from scemos_jax.evaluation import generation_eval as ge
 from scemos_jax.generation import GOAL_READOUTS, Generator
 
-MAX_FRAMES = 240  # the evaluator's (3 segments at most), as `scemos eval generation` uses
-
 
 def sweep(gen, split: str, heading: str, settings: dict, seed: int = 0, oracle_goal: bool = False,
-          everyone: bool = False, progress: bool = True) -> dict:  # fmt: skip
+          everyone: bool = False, max_frames: int = 240, progress: bool = True) -> dict:  # fmt: skip
     ds = gen.dataset
-    todo = ge.sample_annotations(ds, split, None, seed, heading, MAX_FRAMES)
+    todo = ge.sample_annotations(ds, split, None, seed, heading, max_frames)
     scenes = {s: ge._SceneInfo(ds, s, gen.raster_cell) for s in sorted({x.scene for x in todo})}
     rows, t0 = [], time.perf_counter()
     for k, s in enumerate(todo):
@@ -84,6 +82,9 @@ def main(argv=None) -> int:
     p.add_argument("--violation-weight", type=float, default=generation.VIOLATION_WEIGHT_M,
                    help="candidate selection's weight of the fraction of violating frames (m)")  # fmt: skip
     p.add_argument("--oracle-goal", action="store_true", help="tell the planner the true target (its ceiling)")
+    p.add_argument("--max-frames", type=int, default=240,
+                   help="the evaluator's max_frames, which caps the segments (`scemos eval generation` reads it from "
+                        "its evaluator; 240 = 3 segments for the evaluators trained here)")  # fmt: skip
     p.add_argument("--all", action="store_true",
                    help="generate for every annotation (the scene violations of all, as the evaluation's)")  # fmt: skip
     p.add_argument("--out", type=Path, required=True)
@@ -91,7 +92,7 @@ def main(argv=None) -> int:
     generation.VIOLATION_WEIGHT_M = a.violation_weight  # candidate_scores reads it at each call
     settings = {"goal_readout": a.goal_readout, "temperature": a.temperature, "guidance": a.guidance,
                 "candidates": a.candidates, "max_candidates": a.max_candidates}  # fmt: skip
-    rec = sweep(Generator.load(a.run), a.split, a.heading, settings, a.seed, a.oracle_goal, a.all)
+    rec = sweep(Generator.load(a.run), a.split, a.heading, settings, a.seed, a.oracle_goal, a.all, a.max_frames)
     rec = {"run": str(a.run), "violation_weight_m": a.violation_weight, **rec}
     fileio.write_json(a.out, rec)
     print(f"goal accuracy {rec['goal_accuracy']:.3f} ({rec['reached']} / {rec['samples']}) in {rec['seconds']} s; "
