@@ -228,7 +228,8 @@ def cmd_demo(args) -> int:
 
 
 def _candidate_args(q: argparse.ArgumentParser) -> None:
-    """--candidates / --select of `scemos generate` and `scemos eval generation` (Generator.generate's)."""
+    """--candidates, --select, --max-candidates, --temperature and --goal-readout of `scemos generate` and `scemos
+    eval generation` (Generator.generate's)."""
     q.add_argument("--candidates", type=int, default=1,
                    help="plans per segment (the greedy one + sampled ones), keeping the one that stays on the floor"
                         " and out of furniture best")  # fmt: skip

@@ -14,7 +14,6 @@ move (start more than 0.5 m from the target). Choose the radius on ``--split val
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from experiments.generation.goal_sweep import run_args
 from scemos_jax import fileio
 from scemos_jax import rotations as R
 from scemos_jax.data.planner_data import image_input, pose_channels
@@ -47,11 +47,7 @@ def readouts(att: np.ndarray, table: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--run", type=Path, required=True)
-    p.add_argument("--split", default="val", choices=("val", "test"))
-    p.add_argument("--heading", default="random", choices=ge.PROTOCOLS)
-    p.add_argument("--seed", type=int, default=0)
+    p = run_args(__doc__)
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
     gen = Generator.load(a.run)

@@ -68,12 +68,18 @@ def sweep(gen, split: str, heading: str, settings: dict, seed: int = 0, oracle_g
     }  # fmt: skip
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def run_args(doc: str) -> argparse.ArgumentParser:
+    """The parser with what this script and goal_readouts.py share: the run, split, headings and seed."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     p.add_argument("--run", type=Path, required=True)
     p.add_argument("--split", default="val", choices=("val", "test"))
     p.add_argument("--heading", default="random", choices=ge.PROTOCOLS)
     p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main(argv=None) -> int:
+    p = run_args(__doc__)
     p.add_argument("--goal-readout", default="mode", choices=GOAL_READOUTS)
     p.add_argument("--temperature", type=float, default=1.0)
     p.add_argument("--guidance", type=float, default=2.0)
