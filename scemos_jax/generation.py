@@ -392,11 +392,13 @@ class Generator:
         return jnp.asarray(text_features.pooled, jnp.float32), None
 
     def plan(self, text_features, image, key, *, guidance, temperature, top_k, greedy, prefix=None,
-             goal=None, rows: int = 1) -> np.ndarray:  # fmt: skip
+             goal=None, rows: int = 1, greedy_first: bool = False) -> np.ndarray:  # fmt: skip
         """Motion token indices [rows, n] of one segment (always n codes: END is not allowed mid-motion), the
         first ones forced to ``prefix`` [1, m] when given; ``goal`` [1, 2] (body-frame metres) replaces the goal
         head's (goal-input planners; a diagnostic). ``rows`` > 1 plans that many from the same inputs at once
-        (different samples unless ``greedy``; the conditioning and the prefix are computed once for them)."""
+        (different samples unless ``greedy``; the conditioning and the prefix are computed once for them);
+        ``greedy_first`` makes the first of them the greedy plan and the others the ``rows - 1`` that sampling
+        with ``key`` draws (:func:`scemos_jax.models.planner.generate`)."""
         from scemos_jax.models.planner import generate as planner_generate
 
         cfg = self.plan_stage.cfg
@@ -405,6 +407,7 @@ class Generator:
             self.plan_stage.model, self.plan_state.params, text, jnp.asarray(image, jnp.float32), key,
             text_mask=mask, num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
             top_k=top_k, greedy=greedy, allow_end=False, prefix_tokens=prefix, goal=goal, repeat=rows,
+            greedy_first=greedy_first,
         )  # fmt: skip
         return np.asarray(plan.tokens)
 
@@ -548,6 +551,9 @@ class Generator:
                 t = time.perf_counter()
                 if tokens is not None:
                     idx = np.asarray(tokens, np.int32)[s : s + 1]
+                elif not plans and candidates > 1 and greedy:  # the greedy plan and the sampled ones, one call
+                    idx = self.plan(text_f, image, jax.random.fold_in(seg_key, 1), greedy=False, rows=candidates,
+                                    greedy_first=True, **opts)  # fmt: skip
                 elif not plans:
                     idx = self.plan(text_f, image, seg_key, greedy=greedy, **opts)
                     if candidates > 1:

@@ -177,6 +177,29 @@ def test_repeat_shares_the_conditioning_and_equals_repeated_inputs(greedy):
         generate(m, params, text, image, jax.random.PRNGKey(1), text_mask=mask, repeat=0)
 
 
+def test_greedy_first_is_the_greedy_plan_and_the_sampled_ones_in_one_call():
+    """greedy_first: row 0 of each input's group is the greedy plan, the others are the plans that a sampling
+    call with repeat - 1 and the same key draws (what generation's first round of candidates needs)."""
+    cfg = tiny()
+    m, params = init(cfg)
+    text, mask, image = inputs(cfg, seed=5, b=2)
+    r, n, key = 4, cfg.max_tokens, jax.random.PRNGKey(3)
+    prefix = jnp.asarray([[2, 7], [4, 4]], jnp.int32)
+    kw = dict(text_mask=mask, num_tokens=n, guidance_scale=2.0, temperature=3.0, allow_end=False,
+              prefix_tokens=prefix, return_logits=True)  # fmt: skip
+    both = generate(m, params, text, image, key, greedy=False, repeat=r, greedy_first=True, **kw)
+    best = generate(m, params, text, image, key, greedy=True, **kw)
+    drawn = generate(m, params, text, image, key, greedy=False, repeat=r - 1, **kw)
+    tokens, logits = np.asarray(both.tokens).reshape(2, r, n), np.asarray(both.logits).reshape(2, r, n, -1)
+    np.testing.assert_array_equal(tokens[:, 0], np.asarray(best.tokens))
+    np.testing.assert_array_equal(tokens[:, 1:], np.asarray(drawn.tokens).reshape(2, r - 1, n))
+    np.testing.assert_allclose(logits[:, 0], np.asarray(best.logits), atol=1e-5, rtol=1e-5)
+    assert len({tuple(row) for row in tokens[0].tolist()}) > 1  # the sampled rows are not all the greedy one
+    for bad in (dict(greedy=True, repeat=r), dict(greedy=False, repeat=1)):
+        with pytest.raises(ValueError, match="greedy_first"):
+            generate(m, params, text, image, key, greedy_first=True, **bad, **kw)
+
+
 def test_guidance_scale_one_is_conditional_and_zero_is_unconditional():
     cfg = tiny()
     m, params = init(cfg)

@@ -644,7 +644,7 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
              guidance_scale: float | None = None, temperature: float = 1.0, top_k: int | None = None,
              greedy: bool = True, allow_end: bool = True, uncond: str = "all",
              return_logits: bool = False, prefix_tokens=None, goal=None, repeat: int = 1,
-             trim_text: bool = True) -> Plan:  # fmt: skip
+             greedy_first: bool = False, trim_text: bool = True) -> Plan:  # fmt: skip
     """Samples motion tokens autoregressively with a KV cache (one compiled program per shape).
 
     Args:
@@ -667,6 +667,10 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
       repeat: plans each input row this many times (output rows ``b * repeat`` to ``b * repeat + repeat - 1``
         from input row ``b``; ``prefix_tokens`` and ``goal`` are per input row). The conditioning, the goal head
         and the prefix's keys and values are computed once per input row and shared; sampled rows differ.
+      greedy_first: (``repeat`` > 1, sampling) the first of each input row's ``repeat`` plans is the greedy
+        one, the other ``repeat - 1`` are those that ``repeat=repeat - 1`` samples with the same key (equal
+        tokens, to float32 rounding of the logits): the greedy plan and the sampled ones in one call, which
+        reads the weights once per token for all of them instead of once per call.
       trim_text: (token text) drops the text slots after the last valid one of every row before the prefix,
         keeping a power of two of them (at least 8, so that few shapes compile). Exact: a masked slot is never
         attended, so the plan is the same as with every slot (equal tokens, logits to float32 rounding), and
@@ -682,6 +686,8 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
         raise ValueError(f"generate: top_k must be in [1, {cfg.vocab_size}], got {top_k}")
     if int(repeat) < 1:
         raise ValueError(f"generate: repeat must be >= 1, got {repeat}")
+    if greedy_first and (greedy or int(repeat) < 2):
+        raise ValueError("generate: greedy_first needs sampling (greedy=False) and repeat >= 2")
     text, image = jnp.asarray(text), jnp.asarray(image)
     if cfg.text_input == "tokens" and text_mask is None:
         raise ValueError("generate: text_mask is required with text_input='tokens'")
@@ -707,7 +713,7 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
     return _planner_decode(
         model, variables, text, text_mask, image, key, scale, jnp.asarray(temperature, jnp.float32), forced,
         n_forced, goal, num_tokens=num_tokens, guided=guided, uncond=uncond, top_k=top_k, greedy=greedy,
-        allow_end=allow_end, return_logits=return_logits, repeat=int(repeat),
+        allow_end=allow_end, return_logits=return_logits, repeat=int(repeat), greedy_first=bool(greedy_first),
     )  # fmt: skip
 
 
@@ -723,10 +729,11 @@ def text_slots(text_mask: np.ndarray, least: int = 8) -> int:
 @partial(
     jax.jit,
     static_argnames=("model", "num_tokens", "guided", "uncond", "top_k", "greedy", "allow_end", "return_logits",
-                     "repeat"),
+                     "repeat", "greedy_first"),
 )  # fmt: skip
 def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, forced, n_forced, goal, *,
-                    num_tokens, guided, uncond, top_k, greedy, allow_end, return_logits, repeat):  # fmt: skip
+                    num_tokens, guided, uncond, top_k, greedy, allow_end, return_logits, repeat,
+                    greedy_first=False):  # fmt: skip
     cfg = model.cfg
     b = image.shape[0]
     if guided:  # rows [0, B): conditional, [B, 2B): unconditional
@@ -778,7 +785,12 @@ def _planner_decode(model, variables, text, text_mask, image, key, scale, temper
             if top_k is not None:
                 kth = jax.lax.top_k(z, top_k)[0][:, -1:]
                 z = jnp.where(z < kth, -jnp.inf, z)
-            nxt = jax.random.categorical(jax.random.fold_in(key, t), z, axis=-1).astype(jnp.int32)
+            if greedy_first:  # the rows after each group's first are sampled as a call without it would
+                sampled = np.flatnonzero(np.arange(b) % repeat)
+                drawn = jax.random.categorical(jax.random.fold_in(key, t), z[sampled], axis=-1).astype(jnp.int32)
+                nxt = jnp.argmax(masked, axis=-1).astype(jnp.int32).at[sampled].set(drawn)
+            else:
+                nxt = jax.random.categorical(jax.random.fold_in(key, t), z, axis=-1).astype(jnp.int32)
         nxt = jnp.where(t < n_forced, forced[:, t], nxt)
         nxt = jnp.where(done, cfg.pad_id, nxt)
         done = done | (nxt == cfg.end_id)
