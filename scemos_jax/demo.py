@@ -345,10 +345,10 @@ def _markdown(r: dict) -> str:
 # view, the view goal head on 60 rooms of grounding examples, its goal fed to every token, token corruption, 400
 # planner steps, the best of 4 plans, up to 16 while the best still violates; about 15 minutes on 2 cores);
 # "demo-plain" is the demo before it (the paper's planner on the corner view, 300 steps); "cpu" is the CPU recipe
-# of experiments/generation/README.md (24 rooms, the goal head on DINOv2's 16 x 16 patches, 240 rooms of grounding
+# of experiments/generation/README.md (60 rooms, the goal head on DINOv2's 16 x 16 patches, 240 rooms of grounding
 # examples, 2000 planner steps, then the goal head trained alone on 480 more rooms, the best of 8 plans, up to 32,
-# by violations and the goal head's target; about 45 minutes before the goal-head step, which adds about 30); the
-# others are the recipes measured before it, kept so that their rows can be rerun.
+# by violations and the goal head's target; 108 min as one command; at 24 rooms 69 min, with lower goal accuracy
+# and more violations); the others are the recipes measured before it, kept so that their rows can be rerun.
 _LEVERS = dict(view="ego", goal_weight=1.0, goal_head="view", goal_input=True, goal_teacher_prob=1.0,
                goal_every_token=True, token_keep_prob=0.5)  # fmt: skip
 _RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0)
@@ -365,8 +365,9 @@ SIZES = {
     # violations 0.013 / 0.016 of the frames with the goal head on the 16 x 16 grid (dinov2-imgfocus+g16) read at its
     # mode and candidates at temperature 1.6 (0.613 / 0.423 and 0.010 / 0.011 with its mean at temperature 1), against
     # 0.468 / 0.351 and 0.011 / 0.004 on the 7 x 7 patches, and 0.234 / 0.135 before the goal-head step and goal
-    # selection; on 24 rooms before all three 0.273 / 0.295 and 0.018 / 0.019 (experiments/generation/README.md)
-    "cpu": DemoConfig(**dict(_RECIPE, **_LEVERS), grounding_rooms=240, candidates=8, max_candidates=32,
+    # selection; on 24 rooms (--rooms 24) 0.545 / 0.409 and 0.027 / 0.017, before all three 0.273 / 0.295 and
+    # 0.018 / 0.019 (experiments/generation/README.md)
+    "cpu": DemoConfig(**dict(_RECIPE, **_LEVERS, num_scenes=60), grounding_rooms=240, candidates=8, max_candidates=32,
                       goal_tune_steps=3000, goal_tune_rooms=480, select="goal", image_encoder="dinov2-imgfocus+g16",
                       temperature=1.6),
     # the token goal head: goal accuracy 0.159 against 0.114 without it (true headings)

@@ -171,18 +171,24 @@ def candidate_scores(pelvis_xz, floor_min, floor_max, boxes_min, boxes_max, goal
     """Scores [N] (lower is better) of N candidate segments from their world pelvis paths ``pelvis_xz`` [N, T, 2].
 
     ``VIOLATION_WEIGHT_M`` x the fraction of frames outside the floor rectangle or inside a box footprint
-    ([K, 2] each; boxes that contain ``goal_xz`` or ``start_xz`` or lie within GOAL_SLACK_M of the goal are
-    exempt: the target, and the seat a seated start is on), plus ``max(0, |end - goal| - GOAL_SLACK_M)`` when
-    ``goal_xz`` [2] is given."""
+    ([K, 2] each), plus ``max(0, |end - goal| - GOAL_SLACK_M)`` when ``goal_xz`` [2] is given. Exempt are the
+    boxes that contain ``start_xz`` (the seat a seated start is on) and one box for the goal: the nearest to it
+    within GOAL_SLACK_M (the target; the one it lies in, else the one it lies beside). Only one: a goal between
+    two pieces of furniture does not license walking through the other."""
     from scemos_jax.evaluation.generation_metrics import footprint_distance, scene_violation_frames
 
     p = np.asarray(pelvis_xz, np.float64)
     lo = np.asarray(boxes_min, np.float64).reshape(-1, 2)
     hi = np.asarray(boxes_max, np.float64).reshape(-1, 2)
     exempt = np.zeros(len(lo), bool)
-    for point, reach in ((goal_xz, GOAL_SLACK_M), (start_xz, 0.0)):
-        if point is not None and len(lo):
-            exempt |= footprint_distance(np.asarray(point, np.float64)[None], lo, hi) <= reach
+    if start_xz is not None and len(lo):
+        exempt |= footprint_distance(np.asarray(start_xz, np.float64)[None], lo, hi) <= 0.0
+    if goal_xz is not None and len(lo):
+        g = np.asarray(goal_xz, np.float64)
+        d = footprint_distance(g[None], lo, hi)
+        # ties (a goal inside overlapping footprints): the box whose centre is nearest
+        k = np.lexsort((np.linalg.norm((lo + hi) / 2 - g, axis=-1), d))[0]
+        exempt[k] |= d[k] <= GOAL_SLACK_M
     bad = scene_violation_frames(p, floor_min, floor_max, lo, hi, exempt)  # [N, T]
     score = VIOLATION_WEIGHT_M * bad.mean(axis=-1)
     if goal_xz is not None:

@@ -48,8 +48,10 @@ def test_results_table_names_a_demo_run_by_its_command(monkeypatch):
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))
     from experiments.generation.make_tables import demo_command
 
-    cfg = dataclasses.asdict(dataclasses.replace(SIZES["cpu"], num_scenes=60, seed=1))
-    assert demo_command(cfg) == "`scemos demo --size cpu --rooms 60 --seed 1`"
+    cfg = dataclasses.asdict(dataclasses.replace(SIZES["cpu"], seed=1))
+    assert demo_command(cfg) == "`scemos demo --size cpu --seed 1`"
+    cfg = dataclasses.asdict(dataclasses.replace(SIZES["cpu"], num_scenes=24, seed=1))
+    assert demo_command(cfg) == "`scemos demo --size cpu --rooms 24 --seed 1`"  # the world's size is a flag
     cfg = dataclasses.asdict(dataclasses.replace(SIZES["demo"], candidates=8))
     assert demo_command(cfg) == "`scemos demo --size demo` with candidates=8"
 

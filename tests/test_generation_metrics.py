@@ -397,6 +397,17 @@ def test_candidate_scores_count_violations_and_the_miss_beyond_the_slack():
     g = candidate_scores(np.stack([inside, inside]), *floor, *box, goal_xz=(1.0, 3.0 + GOAL_SLACK_M + 0.7))
     np.testing.assert_allclose(g, [0.7, 0.7])
     assert candidate_scores(inside[None], *floor, np.zeros((0, 2)), np.zeros((0, 2)), goal_xz=(1.2, 3.0))[0] == 0.0
+    # a goal between two tables exempts only the one it is nearer: the path through the other still violates
+    two = (np.array([[2.0, 2.0], [2.0, 3.2]]), np.array([[3.0, 3.0], [3.0, 4.0]]))
+    near_second = (3.4, 3.15)  # 0.40 m from the first table, 0.40 m from the second, nearer the second's centre
+    low = np.concatenate([0.5 + 3.0 * t, np.full((11, 1), 2.5)], axis=1)  # crosses the first, ends at (3.5, 2.5)
+    high = np.concatenate([0.5 + 3.0 * t, np.full((11, 1), 3.6)], axis=1)  # crosses the second, ends at (3.5, 3.6)
+    s = candidate_scores(np.stack([low, high]), *floor, *two, goal_xz=near_second)
+    miss = np.maximum(np.linalg.norm(np.stack([low[-1], high[-1]]) - near_second, axis=-1) - GOAL_SLACK_M, 0.0)
+    np.testing.assert_allclose(s, [VIOLATION_WEIGHT_M * through, 0.0] + miss)
+    inner = (2.5, 2.9)  # in the first table: it is exempt, the crossing costs nothing, only the miss counts
+    np.testing.assert_allclose(candidate_scores(low[None], *floor, *two, goal_xz=inner),
+                               [np.linalg.norm(low[-1] - inner) - GOAL_SLACK_M])  # fmt: skip
 
 
 def test_the_cli_mirrors_generation_defaults():

@@ -8,7 +8,8 @@ It generates as `scemos eval generation --select goal` does (the same annotation
 seeds), but only for the annotations that must move (they start more than 0.5 m from their goal; ``--all``: for
 every one, the goal accuracy still of those that must move), and records where each motion ends, where the goal
 head put the target at its first segment and the frames whose pelvis leaves the floor or enters furniture (the
-evaluation's scene violations, of the annotations generated). Its goal accuracy is the evaluation's on the same
+evaluation's scene violations, of the annotations generated; per row also split into frames off the floor and
+frames inside each object). Its goal accuracy is the evaluation's on the same
 settings, at a quarter of the cost. Choose settings on ``--split val``; the test split is for the one chosen.
 """
 
@@ -47,11 +48,16 @@ def sweep(gen, split: str, heading: str, settings: dict, seed: int = 0, oracle_g
                                  goal_at=target if oracle_goal else None, **settings)  # fmt: skip
         end = info.goal_distance(s.target, result.positions[-1, 0, [0, 2]], gt_end)
         gt = np.asarray(ds.positions[seq.offset + s.start : seq.offset + s.end, 0][:, [0, 2]], np.float64)
-        bad = info.violations(np.asarray(result.positions[:, 0, [0, 2]], np.float64), info.exempt(s.target, gt))
+        pelvis, exempt = np.asarray(result.positions[:, 0, [0, 2]], np.float64), info.exempt(s.target, gt)
+        bad = info.violations(pelvis, exempt)
+        floor_min, floor_max = np.asarray(info.meta.floor_min), np.asarray(info.meta.floor_max)
+        inside = ((pelvis[:, None] > info.lo) & (pelvis[:, None] < info.hi)).all(-1) & ~exempt  # [T, K]
         head = float(np.linalg.norm(result.goals[0] - target)) if s.target is not None else None
         rows.append({"sample": k, "text": ds.texts[s.text], "target": s.target, "segments": s.segments,
                      "start_m": round(start, 3), "end_m": round(end, 3), "frames": len(bad),
                      "violation_frames": int(bad.sum()),
+                     "off_floor_frames": int(((pelvis < floor_min) | (pelvis > floor_max)).any(-1).sum()),
+                     "inside_frames": {info.names[j]: int(n) for j, n in enumerate(inside.sum(0)) if n},
                      "head_error_m": None if head is None else round(head, 3)})  # fmt: skip
         if progress:
             print(f"{len(rows):4d} sample {k}: {start:.2f} -> {end:.2f} m  {ds.texts[s.text]!r}", flush=True)

@@ -358,8 +358,10 @@ def closest_size(config: dict) -> tuple[str, dict]:
         return {k: v for k, v in config.items() if k != "seed" and size.get(k) != v
                 and (k != "goal_readout" or config["goal_head"] == "view")}  # fmt: skip
 
-    # the recipe's fields decide, not its image encoder or generation settings (ties: the size defined first)
-    name = min(SIZES, key=lambda n: len(diff(n).keys() - {"image_encoder", "temperature", "goal_readout"}))
+    # the recipe's fields decide, not its world's size (--rooms), image encoder or generation settings (ties: the
+    # size defined first)
+    name = min(SIZES, key=lambda n: len(diff(n).keys() - {"num_scenes", "image_encoder", "temperature",
+                                                          "goal_readout"}))  # fmt: skip
     return name, diff(name)
 
 
@@ -409,9 +411,9 @@ def summary(results: Path) -> str:
         same = seed0["gt"] and drawn(r["evaluation"]["gt"]) == drawn(seed0["gt"])
         # the recipe as seed 0's rows ran it: before the goal-head step, plans picked by scene violations
         before_tune = not r["config"].get("goal_tune_steps") and r["config"].get("select", "scene") == "scene"
-        tune_fields = {"goal_tune_steps", "goal_tune_rooms", "select", "image_encoder", "goal_readout", "temperature"}
-        if (r["config"]["seed"] and name == "cpu" and set(diff) <= {"candidates", "max_candidates", *tune_fields}
-                and before_tune and same):  # fmt: skip
+        free = {"num_scenes", "candidates", "max_candidates", "goal_tune_steps", "goal_tune_rooms", "select",
+                "image_encoder", "goal_readout", "temperature"}  # fmt: skip
+        if r["config"]["seed"] and name == "cpu" and set(diff) <= free and before_tune and same:
             runs.append((r["config"]["seed"], {h: e["metrics"] for h, e in r["evaluation"].items()}))
     runs = [(seed, m) for seed, m in runs if len(m) == 2]
     if len(runs) > 1:
@@ -419,7 +421,7 @@ def summary(results: Path) -> str:
                                    for name, key in (("goal", "goal_accuracy"), ("violations", "scene_violations")))
         seeds = " / ".join(str(seed) for seed, _ in runs)
         out.append(f"| the CPU recipe before its goal-head step, best of 8 plans by violations without extra "
-                   f"rounds, seeds {seeds} (each its own world) "
+                   f"rounds, seeds {seeds} (each its own 24-room world) "
                    f"| | | {cell('gt')} | {cell('random')} | |")  # fmt: skip
     big = _load(results / f"{BIG_WORLD}.json")
     if big:  # the CPU recipe on a larger world: its demo run, and the true tokens decoded on it
