@@ -50,13 +50,13 @@ def sweep(gen, split: str, heading: str, settings: dict, seed: int = 0, oracle_g
         gt = np.asarray(ds.positions[seq.offset + s.start : seq.offset + s.end, 0][:, [0, 2]], np.float64)
         pelvis, exempt = np.asarray(result.positions[:, 0, [0, 2]], np.float64), info.exempt(s.target, gt)
         bad = info.violations(pelvis, exempt)
-        floor_min, floor_max = np.asarray(info.meta.floor_min), np.asarray(info.meta.floor_max)
+        off_floor = info.violations(pelvis, np.ones_like(exempt))  # every box exempt: the floor test alone
         inside = ((pelvis[:, None] > info.lo) & (pelvis[:, None] < info.hi)).all(-1) & ~exempt  # [T, K]
         head = float(np.linalg.norm(result.goals[0] - target)) if s.target is not None else None
         rows.append({"sample": k, "text": ds.texts[s.text], "target": s.target, "segments": s.segments,
                      "start_m": round(start, 3), "end_m": round(end, 3), "frames": len(bad),
                      "violation_frames": int(bad.sum()),
-                     "off_floor_frames": int(((pelvis < floor_min) | (pelvis > floor_max)).any(-1).sum()),
+                     "off_floor_frames": int(off_floor.sum()),
                      "inside_frames": {info.names[j]: int(n) for j, n in enumerate(inside.sum(0)) if n},
                      "head_error_m": None if head is None else round(head, 3)})  # fmt: skip
         if progress:

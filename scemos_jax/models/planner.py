@@ -733,7 +733,7 @@ def text_slots(text_mask: np.ndarray, least: int = 8) -> int:
 )  # fmt: skip
 def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, forced, n_forced, goal, *,
                     num_tokens, guided, uncond, top_k, greedy, allow_end, return_logits, repeat,
-                    greedy_first=False):  # fmt: skip
+                    greedy_first):  # fmt: skip
     cfg = model.cfg
     b = image.shape[0]
     if guided:  # rows [0, B): conditional, [B, 2B): unconditional
