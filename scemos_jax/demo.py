@@ -94,17 +94,16 @@ def _last_metrics(workdir: Path) -> dict:
 
 def _prompts(ds, scene: str, rng: np.random.Generator, n: int) -> list[tuple[str, str]]:
     """(prompt, object name) pairs naming furniture of ``scene``, from the world's own templates."""
-    from scemos_jax.synth.texts import describe
+    from scemos_jax.synth.texts import describe, distinguishing_color
 
     meta = ds.scene_meta(scene)
     furniture = [o for o in meta.objects if o.label not in ("floor", "wall")]
     kinds = {"chair": "sit", "sofa": "sit", "stool": "sit", "platform": "step_up", "stairs": "step_up"}
     out = []
     for o in furniture:
-        kind = kinds.get(o.label, "walk_to")
-        out.append(
-            (describe(kind if rng.random() < 0.5 else "walk_to", rng, label=o.label, color=o.color_name), o.name)
-        )
+        kind = kinds.get(o.label, "walk_to") if rng.random() < 0.5 else "walk_to"
+        text = describe(kind, rng, label=o.label, color=o.color_name, always_color=distinguishing_color(o, furniture))
+        out.append((text, o.name))
     rng.shuffle(out)
     return out[:n]
 
@@ -160,12 +159,13 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         ds = None
     if ds is not None:
         # a run resumes its own world only: another size or seed would mix its stages with a different world's
-        built = (len(ds.scenes), ds.info.get("world", {}).get("sequences_per_scene"), ds.info.get("seed"))
-        if built != (cfg.num_scenes, cfg.sequences_per_scene, cfg.seed):
+        w = ds.info.get("world", {})
+        built = (len(ds.scenes), w.get("sequences_per_scene"), ds.info.get("seed"), w.get("distinct_texts", False))
+        if built != (cfg.num_scenes, cfg.sequences_per_scene, cfg.seed, WorldConfig.distinct_texts):
             raise FileExistsError(
-                f"{data}: an existing world of {built[0]} rooms x {built[1]} sequences (seed {built[2]}), but this "
-                f"demo asks for {cfg.num_scenes} x {cfg.sequences_per_scene} (seed {cfg.seed}); pass another --out "
-                f"or remove {out}"
+                f"{data}: an existing world of {built[0]} rooms x {built[1]} sequences (seed {built[2]}"
+                f"{'' if built[3] else ', texts from before distinct_texts'}), but this demo asks for "
+                f"{cfg.num_scenes} x {cfg.sequences_per_scene} (seed {cfg.seed}); pass another --out or remove {out}"
             )
         _log(f"using the existing world at {data}")
     else:

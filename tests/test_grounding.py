@@ -61,6 +61,17 @@ def test_examples_name_every_piece_of_furniture_with_its_body_frame_goal(world):
         assert {"chair": ("chair", "seat"), "sofa": ("sofa", "couch", "settee")}.get(o.label, ("",))[0] in text \
             or any(w in text for w in ("stair", "step", "platform", "podium", "stool", "seat", "couch", "settee",
                                        "chair", "sofa", "table", "bench"))  # fmt: skip
+    # a text names the colour of an object whose label another piece of furniture of its room has
+    shared = 0
+    for i in range(3):
+        room = generate_room(int(np.random.SeedSequence([0, grounding.ROOM_SEED_OFFSET, i]).generate_state(1)[0]), "r")
+        furniture = [o for o in room.meta.objects if o.label not in ("floor", "wall")]
+        for v in np.flatnonzero(g.view_room == i):
+            for r, o in zip(np.flatnonzero(g.view == v), furniture, strict=True):
+                if sum(p.label == o.label for p in furniture) > 1:
+                    shared += 1
+                    assert o.color_name in g.texts[g.text[r]], (o.name, g.texts[g.text[r]])
+    assert shared >= 2
     # the same seed draws the same file
     again = grounding.build(3, 2, image_encoder=world["enc"], render_opts=RENDER, progress=False)
     np.testing.assert_array_equal(again["goal"], g.goal)

@@ -24,3 +24,20 @@ def test_deterministic_and_errors():
         describe("fly", np.random.default_rng(0))
     with pytest.raises(ValueError, match="needs an object label"):
         describe("sit", np.random.default_rng(0))
+
+
+def test_always_color_names_the_colour_and_draws_nothing():
+    from types import SimpleNamespace as O
+
+    from scemos_jax.synth.texts import distinguishing_color
+
+    for seed in range(20):
+        r1, r2 = np.random.default_rng(seed), np.random.default_rng(seed)
+        for color in ("blue", None):
+            plain = describe("walk_to", r1, label="chair", color=color)
+            forced = describe("walk_to", r2, label="chair", color=color, always_color="blue")
+            assert "blue" in forced and forced.replace("blue ", "") == plain.replace("blue ", "")
+        assert r1.random() == r2.random()  # the same draws were made
+    room = [O(name="c0", label="chair", color_name="red"), O(name="c1", label="chair", color_name="blue"),
+            O(name="t0", label="table", color_name="red")]  # fmt: skip
+    assert [distinguishing_color(o, room) for o in room] == ["red", "blue", None]

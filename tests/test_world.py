@@ -1,8 +1,10 @@
 """The built-in synthetic world: physical limits, scene dependence, determinism (issue 3's must-shows)."""
 
+import dataclasses
 import filecmp
 import functools
 import os
+import re
 
 import numpy as np
 import pytest
@@ -146,3 +148,40 @@ def test_annotations_name_their_target_and_a_walk_to_it_ends_within_half_a_metre
                 d = _footprint_distance(meta, t.target, pelvis[t.end - 1, [0, 2]])
                 assert d <= 0.45, (s.id, t, d)
     assert {"walk_to", "sit", "stand_up"} <= kinds and walks >= 5
+
+
+def test_texts_tell_apart_objects_that_share_a_label(world, tmp_path):
+    """A text naming an object whose label another piece of furniture of the room has names its colour
+    (``distinct_texts``, the default); ``distinct_texts=False`` draws the same rooms and motions, and its texts
+    differ only by the colour words the default adds."""
+    from scemos_jax.synth.texts import OBJECT_NAMES
+
+    def names_object(text, label):
+        return any(re.search(rf"\b{n}\b", text) for n in OBJECT_NAMES[label])
+
+    shared = 0
+    for s in world.sequences:
+        furniture = [o for o in world.scene_meta(s.scene).objects if o.label not in ("floor", "wall")]
+        for t in s.texts:
+            if t.target is None:
+                continue
+            obj = next(o for o in furniture if o.name == t.target)
+            if names_object(t.text, obj.label) and sum(o.label == obj.label for o in furniture) > 1:
+                shared += 1
+                assert obj.color_name in t.text, (s.id, t.text, obj.name)
+    assert shared >= 3
+
+    small = WorldConfig(num_scenes=4, sequences_per_scene=2, seconds=(10.0, 14.0))
+    a = build_world(tmp_path / "a", small, seed=5, progress=False)
+    b = build_world(tmp_path / "b", dataclasses.replace(small, distinct_texts=False), seed=5, progress=False)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    assert all(a.scene_meta(s.id) == b.scene_meta(s.id) for s in a.scenes)
+    added = 0
+    for sa, sb in zip(a.sequences, b.sequences, strict=True):
+        assert [(t.start, t.end, t.target) for t in sa.texts] == [(t.start, t.end, t.target) for t in sb.texts]
+        for ta, tb in zip(sa.texts, sb.texts):
+            if ta.text != tb.text:
+                colour = a.scene_meta(sa.scene).object(ta.target).color_name
+                assert ta.text.replace(f"{colour} ", "", 1) == tb.text, (ta.text, tb.text)
+                added += 1
+    assert added >= 1

@@ -6,7 +6,8 @@ in; a room and its views cost seconds, so this module draws many more rooms of t
 (:func:`~scemos_jax.synth.rooms.generate_room`), stands a body at random free spots with random headings,
 renders the ego view there (exactly at the pose, as generation does, so the pose channels are
 ``(0, 1, 0, 0)``), encodes it with the planner's image encoder, and names every piece of furniture with the
-world's own sentence templates (:func:`~scemos_jax.synth.texts.describe`). The target of a text is the centre
+world's own sentence templates (:func:`~scemos_jax.synth.texts.describe`), with its colour whenever another piece of
+furniture of the room has its label (as the world's texts). The target of a text is the centre
 of the named object's footprint in the body frame (+z ahead, +x to the left), as
 :func:`~scemos_jax.data.planner_data.window_goals` gives for motion windows.
 
@@ -56,7 +57,7 @@ def build(num_rooms: int, views_per_room: int, *, image_encoder, seed: int = 0, 
     from scemos_jax.scene import bev
     from scemos_jax.scene.mesh import load_scene_mesh
     from scemos_jax.synth.rooms import generate_room
-    from scemos_jax.synth.texts import describe
+    from scemos_jax.synth.texts import describe, distinguishing_color
 
     if num_rooms < 1 or views_per_room < 1:
         raise ValueError(f"grounding examples need >= 1 room and view per room, got {num_rooms} x {views_per_room}")
@@ -81,7 +82,8 @@ def build(num_rooms: int, views_per_room: int, *, image_encoder, seed: int = 0, 
                 images.append(bev.render_bev(mesh, meta, xz, camera=cam, **render_opts))
                 for o in furniture:
                     kind = _KINDS.get(o.label, "walk_to") if rng.random() < 0.5 else "walk_to"
-                    s = describe(kind, rng, label=o.label, color=o.color_name if rng.random() < 0.5 else None)
+                    s = describe(kind, rng, label=o.label, color=o.color_name if rng.random() < 0.5 else None,
+                                 always_color=distinguishing_color(o, furniture))  # fmt: skip
                     c = (np.asarray(o.box_min, np.float64) + np.asarray(o.box_max, np.float64)) / 2
                     body = rotate_y(np.array([c[0] - xz[0], 0.0, c[2] - xz[1]]), -h)
                     example_view.append(n_views)

@@ -44,17 +44,31 @@ _TEMPLATES: dict[str, tuple[str, ...]] = {
 KINDS = tuple(_TEMPLATES)
 
 
-def object_phrase(label: str, color: str | None, rng: np.random.Generator, color_prob: float = 0.6) -> str:
-    """'red chair', 'couch', ...: a synonym of the label, with its colour some of the time."""
+def object_phrase(label: str, color: str | None, rng: np.random.Generator, color_prob: float = 0.6,
+                  always_color: str | None = None) -> str:  # fmt: skip
+    """'red chair', 'couch', ...: a synonym of the label, with its colour ``color`` some of the time
+    (``color_prob``) and ``always_color`` every time. ``always_color`` draws nothing: a world or grounding file
+    drawn with it has the same rooms, motions and views as one without, and only texts differ."""
     names = OBJECT_NAMES.get(label, (label,))
     name = names[int(rng.integers(len(names)))]
     if color and rng.random() < color_prob:
         return f"{color} {name}"
-    return name
+    return f"{always_color} {name}" if always_color else name
 
 
-def describe(kind: str, rng: np.random.Generator, *, label: str | None = None, color: str | None = None) -> str:
-    """One sentence for an action segment of ``kind`` (see ``KINDS``), naming the object when given."""
+def distinguishing_color(obj, objects) -> str | None:
+    """The colour a text must name for ``obj`` (its ``color_name``) when another of ``objects`` (objects with
+    ``name``, ``label``, ``color_name``) has its label: "the chair" of a room with two chairs names neither,
+    "the red chair" names one. None when its label is unique. Two objects of one label and one colour stay
+    ambiguous: nothing in the texts tells them apart."""
+    same = any(o.label == obj.label and o.name != obj.name for o in objects)
+    return obj.color_name if same else None
+
+
+def describe(kind: str, rng: np.random.Generator, *, label: str | None = None, color: str | None = None,
+             always_color: str | None = None) -> str:  # fmt: skip
+    """One sentence for an action segment of ``kind`` (see ``KINDS``), naming the object when given: with its
+    colour ``color`` some of the time and ``always_color`` always (:func:`object_phrase`)."""
     if kind not in _TEMPLATES:
         raise ValueError(f"unknown action kind {kind!r}; expected one of {KINDS}")
     options = _TEMPLATES[kind]
@@ -64,5 +78,5 @@ def describe(kind: str, rng: np.random.Generator, *, label: str | None = None, c
     if "{obj}" in template:
         if label is None:
             raise ValueError(f"action kind {kind!r} needs an object label")
-        return template.format(obj=object_phrase(label, color, rng))
+        return template.format(obj=object_phrase(label, color, rng, always_color=always_color))
     return template

@@ -37,7 +37,7 @@ from scemos_jax.synth import motion as sm
 from scemos_jax.synth import navigation as nav
 from scemos_jax.synth.furniture import scene_boxes
 from scemos_jax.synth.rooms import CLIMB_LABELS, SEAT_LABELS, RoomConfig, generate_room
-from scemos_jax.synth.texts import describe
+from scemos_jax.synth.texts import describe, distinguishing_color
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +61,10 @@ class WorldConfig:
     # stand spots 0.4 m in front of an object: a walk to it ends inside the evaluation's 0.5 m goal radius
     # (scemos_jax/evaluation/generation_eval.py) and outside the 0.33 m clearance of the paths
     room: RoomConfig = dataclasses.field(default_factory=lambda: RoomConfig(body_radius=0.33, stand_distance=0.4))
+    # a text naming an object that shares its label with other furniture of the room always names its colour, so
+    # that it names one object ("the red chair"; :func:`~scemos_jax.synth.texts.distinguishing_color`); False: the
+    # colour some of the time whatever the room, as worlds before 2026-12-21 (the same rooms and motions)
+    distinct_texts: bool = True
 
     def __post_init__(self):
         if self.num_scenes < 3:
@@ -150,10 +154,16 @@ def _open_steps(steps, surface, ahead: float = 0.45, headroom: float = 0.2):
 
 
 def _activity(kind: str, script: _Script, meta: SceneMeta, free: nav.FreeSpace, rng, body: sm.BodyParams,
-              surface) -> bool:  # fmt: skip
-    """Appends one activity to the script; False when the room cannot host it (nothing is appended then)."""
+              surface, distinct: bool = True) -> bool:  # fmt: skip
+    """Appends one activity to the script; False when the room cannot host it (nothing is appended then).
+    ``distinct``: texts name an object's colour whenever another piece of furniture has its label."""
     speed = body.walk_speed
     furniture = [o for o in meta.objects if o.label not in ("floor", "wall")]
+
+    def say(kind_, obj, color=True):  # a text naming obj
+        return describe(kind_, rng, label=obj.label, color=obj.color_name if color else None,
+                        always_color=distinguishing_color(obj, furniture) if distinct else None)  # fmt: skip
+
     n_before = len(script.actions)
     ok = True
     if kind == "sit":
@@ -164,14 +174,14 @@ def _activity(kind: str, script: _Script, meta: SceneMeta, free: nav.FreeSpace, 
         sits, stands = [t for t in obj.targets if t.kind == "sit"], _stand_targets(obj)
         k = int(rng.integers(len(sits)))
         sit, stand = sits[k], stands[min(k, len(stands) - 1)]
-        walk_text = describe("walk_to", rng, label=obj.label, color=obj.color_name)
+        walk_text = say("walk_to", obj)
         ok = _walk_to(script, free, np.asarray(stand.position)[[0, 2]], walk_text, obj, speed)
         if ok:
             act = sm.SitDown(_seat_pelvis(obj, sit, body), sit.heading, obj.top_height)
-            script.add(act, describe("sit", rng, label=obj.label, color=obj.color_name), obj, 3.0)
+            script.add(act, say("sit", obj), obj, 3.0)
             secs = float(rng.uniform(1.0, 5.0))
-            script.add(sm.Idle(secs), describe("sit_idle", rng, label=obj.label), obj, secs)
-            script.add(sm.StandUp(), describe("stand_up", rng, label=obj.label), obj, 2.5)
+            script.add(sm.Idle(secs), say("sit_idle", obj, color=False), obj, secs)
+            script.add(sm.StandUp(), say("stand_up", obj, color=False), obj, 2.5)
     elif kind == "step":
         climbs = [o for o in furniture if o.label in CLIMB_LABELS and any(t.kind == "step" for t in o.targets)]
         if not climbs:
@@ -182,16 +192,16 @@ def _activity(kind: str, script: _Script, meta: SceneMeta, free: nav.FreeSpace, 
             return False
         stand = _stand_targets(obj)[0]
         floor_xz = np.asarray(stand.position)[[0, 2]]
-        walk_text = describe("walk_to", rng, label=obj.label, color=obj.color_name)
+        walk_text = say("walk_to", obj)
         ok = _walk_to(script, free, floor_xz, walk_text, obj, speed)
         if ok:
-            up = describe("step_up", rng, label=obj.label, color=obj.color_name)
+            up = say("step_up", obj)
             for t in steps:  # lowest first: one step up per tread
                 act = sm.StepUp((t.position[0], t.position[2]), t.position[1], heading=t.heading)
                 script.add(act, up, obj, 1.5)
             secs = float(rng.uniform(0.5, 3.0))
             script.add(sm.Idle(secs), describe("idle", rng), obj, secs)
-            down = describe("step_down", rng, label=obj.label)
+            down = say("step_down", obj, color=False)
             for t in steps[-2::-1]:
                 script.add(sm.StepDown((t.position[0], t.position[2]), t.position[1]), down, obj, 1.5)
             script.add(sm.StepDown(tuple(floor_xz), 0.0), down, obj, 1.5)
@@ -203,7 +213,7 @@ def _activity(kind: str, script: _Script, meta: SceneMeta, free: nav.FreeSpace, 
         obj = objs[int(rng.integers(len(objs)))]
         stands = _stand_targets(obj)
         goal = np.asarray(stands[int(rng.integers(len(stands)))].position)[[0, 2]]
-        ok = _walk_to(script, free, goal, describe("walk_to", rng, label=obj.label, color=obj.color_name), obj, speed)
+        ok = _walk_to(script, free, goal, say("walk_to", obj), obj, speed)
     elif kind == "wander":
         goal = nav.random_free_point(free, rng)
         if np.linalg.norm(goal - script.xz) < 1.0:
@@ -231,11 +241,12 @@ def plan_sequence(meta: SceneMeta, free: nav.FreeSpace, surface, rng, cfg: World
     script = _Script(xz=nav.random_free_point(free, rng))
     # start with an object interaction so short sequences still show the scene mattering
     first = ["sit", "step"][int(rng.integers(2))]
-    _activity(first, script, meta, free, rng, body, surface)
+    _activity(first, script, meta, free, rng, body, surface, cfg.distinct_texts)
     tries = 0
     while script.seconds < target and tries < 50:
         tries += 1
-        _activity(kinds[int(rng.choice(len(kinds), p=weights))], script, meta, free, rng, body, surface)
+        kind = kinds[int(rng.choice(len(kinds), p=weights))]
+        _activity(kind, script, meta, free, rng, body, surface, cfg.distinct_texts)
     if not script.actions or not isinstance(script.actions[0], sm.Walk):
         # the synthesiser starts from the first walk's first waypoint; make sure there is one
         for _ in range(10):
