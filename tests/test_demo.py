@@ -54,6 +54,9 @@ def test_results_table_names_a_demo_run_by_its_command(monkeypatch):
     assert demo_command(cfg) == "`scemos demo --size cpu --rooms 24 --seed 1`"  # the world's size is a flag
     cfg = dataclasses.asdict(dataclasses.replace(SIZES["demo"], candidates=8))
     assert demo_command(cfg) == "`scemos demo --size demo` with candidates=8"
+    # a report from before a field existed ran as BEFORE_FIELDS says: worlds before distinct texts
+    old = {k: v for k, v in dataclasses.asdict(SIZES["cpu"]).items() if k != "distinct_texts"}
+    assert demo_command(old) == "`scemos demo --size cpu` with distinct_texts=False"
 
 
 def test_demo_refuses_to_resume_another_world(tmp_path):
@@ -62,7 +65,7 @@ def test_demo_refuses_to_resume_another_world(tmp_path):
 
     build_world(tmp_path / "world", WorldConfig(num_scenes=3, sequences_per_scene=1), seed=0, progress=False)
     for cfg in (DemoConfig(num_scenes=4, sequences_per_scene=1), DemoConfig(num_scenes=3, sequences_per_scene=1,
-                                                                             seed=1)):  # fmt: skip
+                seed=1), DemoConfig(num_scenes=3, sequences_per_scene=1, distinct_texts=False)):  # fmt: skip
         with pytest.raises(FileExistsError, match="an existing world of 3 rooms x 1 sequences"):
             run_demo(tmp_path, cfg)
 

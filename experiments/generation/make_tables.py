@@ -93,7 +93,8 @@ SUMMARY = (
 )
 SUMMARY_START, SUMMARY_END = "<!-- generation-summary:start -->", "<!-- generation-summary:end -->"
 DEMO_START, DEMO_END = "<!-- demo-runs:start -->", "<!-- demo-runs:end -->"
-BEFORE_FIELDS = {"goal_readout": "mean"}  # DemoConfig fields whose default differs from what ran before they existed
+# DemoConfig fields whose default differs from what ran before they existed
+BEFORE_FIELDS = {"goal_readout": "mean", "distinct_texts": False}
 
 
 def _load(path: Path):
@@ -412,7 +413,7 @@ def summary(results: Path) -> str:
         # the recipe as seed 0's rows ran it: before the goal-head step, plans picked by scene violations
         before_tune = not r["config"].get("goal_tune_steps") and r["config"].get("select", "scene") == "scene"
         free = {"num_scenes", "candidates", "max_candidates", "goal_tune_steps", "goal_tune_rooms", "select",
-                "image_encoder", "goal_readout", "temperature"}  # fmt: skip
+                "image_encoder", "goal_readout", "temperature", "distinct_texts"}  # fmt: skip
         if r["config"]["seed"] and name == "cpu" and set(diff) <= free and before_tune and same:
             runs.append((r["config"]["seed"], {h: e["metrics"] for h, e in r["evaluation"].items()}))
     runs = [(seed, m) for seed, m in runs if len(m) == 2]
