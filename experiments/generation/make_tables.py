@@ -262,6 +262,19 @@ def tables(results: Path) -> str:
                        f"{m['direction_cosine']:.2f} | {m['scene_violations']:.3f} | "
                        f"{m['r_precision']['top1']['mean']:.3f} | {m['fid']:.3f} |")  # fmt: skip
         out.append("")
+    ambiguity = [_load(p) for p in sorted(results.glob("text-ambiguity-*.json"))]
+    if ambiguity:
+        out.append("**Texts that fit two objects** (`text_ambiguity.py`: annotations scored for goal accuracy whose "
+                   "text another piece of furniture of the room fits too, same label and no colour, or the same "
+                   "colour):")  # fmt: skip
+        out.append("")
+        splits = list(ambiguity[0]["splits"])
+        out.append("| world | distinct_texts | " + " | ".join(splits) + " |")
+        out.append("|---|---|" + "---|" * len(splits))
+        for r in ambiguity:
+            cells = [f"{v['ambiguous']} / {v['scored_with_target']}" for v in r["splits"].values()]
+            out.append(f"| {r['world']} | {r['distinct_texts']} | " + " | ".join(cells) + " |")
+        out.append("")
     demos = demo_runs(results)
     if demos:
         out.append("**Whole `scemos demo` runs** (one command each, world to evaluation; wall time and the evaluation "
