@@ -43,7 +43,8 @@ def cmd_import_trumans(args) -> int:
 def cmd_data_synth(args) -> int:
     from scemos_jax.synth.world import WorldConfig, build_world
 
-    cfg = WorldConfig(num_scenes=args.scenes, sequences_per_scene=args.sequences_per_scene, seconds=tuple(args.seconds))
+    cfg = WorldConfig(num_scenes=args.scenes, sequences_per_scene=args.sequences_per_scene,
+                      seconds=tuple(args.seconds), distinct_texts=args.distinct_texts)  # fmt: skip
     ds = build_world(args.out, cfg, seed=args.seed, overwrite=args.overwrite, progress=True)
     hours = ds.num_frames / ds.fps / 3600
     print(f"wrote {ds.root}: {len(ds.scenes)} scenes, {len(ds.sequences)} sequences, {ds.num_frames} frames", end="")
@@ -266,6 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--sequences-per-scene", type=int, default=4)
     q.add_argument("--seconds", type=float, nargs=2, default=(10.0, 40.0), metavar=("MIN", "MAX"))
+    q.add_argument("--distinct-texts", action=argparse.BooleanOptionalAction, default=True,
+                   help="texts name an object's colour whenever another piece of furniture has its label (default); "
+                        "--no-distinct-texts: the colour some of the time, as worlds before 2026-12-21")  # fmt: skip
     q.add_argument("--overwrite", action="store_true")
     q.set_defaults(func=cmd_data_synth)
 

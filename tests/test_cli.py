@@ -26,3 +26,13 @@ def test_errors_name_the_file(tmp_path, capsys):
     assert "missing" in err and "dataset folder not found" in err
     with pytest.raises(SystemExit):
         main(["data", "nonsense"])
+
+
+def test_data_synth_records_its_text_setting(tmp_path):
+    from scemos_jax.data.format import load_dataset
+
+    for flag, want in (([], True), (["--no-distinct-texts"], False)):
+        out = tmp_path / f"w{want}"
+        assert main(["data", "synth", "--out", str(out), "--scenes", "3", "--sequences-per-scene", "1",
+                     "--seconds", "8", "10", *flag]) == 0  # fmt: skip
+        assert load_dataset(out).info["world"]["distinct_texts"] is want
