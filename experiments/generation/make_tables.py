@@ -62,6 +62,7 @@ RECIPES = (
 # the CPU recipe on a larger world: its `scemos demo` report (demo-<BIG_WORLD>.json's evaluations head the table)
 # and the rows evaluated on that run, (row label, file stem)
 BIG_WORLD = "demo-cpu-rooms60"
+DEFAULT_RUN = "demo-cpu-rooms60-distinct"  # `scemos demo --size cpu` as it is now (texts that name one object)
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
 BIG_WORLD_ROWS = (
     ("the same, up to 64 plans per segment instead of 32", "recipe60-m64"),
@@ -437,14 +438,18 @@ def summary(results: Path) -> str:
         out.append(f"| the CPU recipe before its goal-head step, best of 8 plans by violations without extra "
                    f"rounds, seeds {seeds} (each its own 24-room world) "
                    f"| | | {cell('gt')} | {cell('random')} | |")  # fmt: skip
+    metrics_cell = lambda m: ", ".join(f"{name} {fmt(_value(m, key))}" for name, key in  # noqa: E731
+                               (("goal", "goal_accuracy"), ("violations", "scene_violations"), ("R@1", "r1")))
+    for stem in (DEFAULT_RUN, BIG_WORLD):  # the CPU recipe as it is, then the run the rows below were measured on
+        r = _load(results / f"{stem}.json")
+        if r:
+            n, ev = r["config"]["num_scenes"], r["evaluation"]
+            out.append(f"| the CPU recipe on a {n}-room world ({demo_command(r['config'])}; "
+                       f"{ev['gt']['metrics']['goal_samples']} annotations must move) | | | "
+                       f"{metrics_cell(ev['gt']['metrics'])} | {metrics_cell(ev['random']['metrics'])} "
+                       "| |")  # fmt: skip
     big = _load(results / f"{BIG_WORLD}.json")
-    if big:  # the CPU recipe on a larger world: its demo run, and the true tokens decoded on it
-        n, ev = big["config"]["num_scenes"], big["evaluation"]
-        metrics_cell = lambda m: ", ".join(f"{name} {fmt(_value(m, key))}" for name, key in  # noqa: E731
-                                   (("goal", "goal_accuracy"), ("violations", "scene_violations"), ("R@1", "r1")))
-        out.append(f"| the CPU recipe on a {n}-room world ({demo_command(big['config'])}; "
-                   f"{ev['gt']['metrics']['goal_samples']} annotations must move) | | | "
-                   f"{metrics_cell(ev['gt']['metrics'])} | {metrics_cell(ev['random']['metrics'])} | |")  # fmt: skip
+    if big:  # the rows evaluated on that run, and the true tokens decoded on it
         for label, stem in BIG_WORLD_ROWS:
             recs = _evals(results, stem)
             if stem in BIG_WORLD_SUMMARY and any(recs.values()):
