@@ -56,6 +56,7 @@ DEFAULT_REFINE = "horizontal"
 # lies from the goal head's target (m); the lowest score wins, ties to the greedy plan
 VIOLATION_WEIGHT_M = 4.0
 GOAL_SLACK_M = 0.5
+GOAL_DISTANCE = "footprint"  # what candidate_scores measures a plan's miss from (records written before: "point")
 SELECTIONS = ("scene", "goal")  # what candidate selection scores: scene violations alone, or also the goal
 # where the view goal head's attention puts the target: "mode", the mean shift (radius GOAL_MODE_RADIUS_M) from its
 # attention-weighted mean to the mass nearest it, fed to the planner and to candidate selection; "mean", the
@@ -171,10 +172,14 @@ def candidate_scores(pelvis_xz, floor_min, floor_max, boxes_min, boxes_max, goal
     """Scores [N] (lower is better) of N candidate segments from their world pelvis paths ``pelvis_xz`` [N, T, 2].
 
     ``VIOLATION_WEIGHT_M`` x the fraction of frames outside the floor rectangle or inside a box footprint
-    ([K, 2] each), plus ``max(0, |end - goal| - GOAL_SLACK_M)`` when ``goal_xz`` [2] is given. Exempt are the
+    ([K, 2] each), plus ``max(0, distance - GOAL_SLACK_M)`` when ``goal_xz`` [2] is given. Exempt are the
     boxes that contain ``start_xz`` (the seat a seated start is on) and one box for the goal: the nearest to it
     within GOAL_SLACK_M (the target; the one it lies in, else the one it lies beside). Only one: a goal between
-    two pieces of furniture does not license walking through the other."""
+    two pieces of furniture does not license walking through the other. The distance is the segment end's to
+    that box's footprint, as the evaluation measures a goal reached (``GOAL_DISTANCE``; to the point itself
+    where no box is that near): a plan that stops at the near end of a bed whose far end the point is on has
+    reached it (on the 60-room recipe's val split from random headings: violations 0.030 -> 0.016 of the
+    frames, goal accuracy 46 -> 45 of 72, against the distance to the point)."""
     from scemos_jax.evaluation.generation_metrics import footprint_distance, scene_violation_frames
 
     p = np.asarray(pelvis_xz, np.float64)
@@ -183,17 +188,22 @@ def candidate_scores(pelvis_xz, floor_min, floor_max, boxes_min, boxes_max, goal
     exempt = np.zeros(len(lo), bool)
     if start_xz is not None and len(lo):
         exempt |= footprint_distance(np.asarray(start_xz, np.float64)[None], lo, hi) <= 0.0
+    target = None  # the goal's box
     if goal_xz is not None and len(lo):
         g = np.asarray(goal_xz, np.float64)
         d = footprint_distance(g[None], lo, hi)
         # ties (a goal inside overlapping footprints): the box whose centre is nearest
         k = np.lexsort((np.linalg.norm((lo + hi) / 2 - g, axis=-1), d))[0]
-        exempt[k] |= d[k] <= GOAL_SLACK_M
+        if d[k] <= GOAL_SLACK_M:
+            exempt[k], target = True, k
     bad = scene_violation_frames(p, floor_min, floor_max, lo, hi, exempt)  # [N, T]
     score = VIOLATION_WEIGHT_M * bad.mean(axis=-1)
     if goal_xz is not None:
-        miss = np.linalg.norm(p[:, -1] - np.asarray(goal_xz, np.float64), axis=-1) - GOAL_SLACK_M
-        score = score + np.maximum(miss, 0.0)
+        if target is not None:  # GOAL_DISTANCE: from the goal's box, as the evaluation measures a goal reached
+            to_goal = footprint_distance(p[:, -1], lo[target], hi[target])
+        else:
+            to_goal = np.linalg.norm(p[:, -1] - np.asarray(goal_xz, np.float64), axis=-1)
+        score = score + np.maximum(to_goal - GOAL_SLACK_M, 0.0)
     return score
 
 

@@ -403,11 +403,18 @@ def test_candidate_scores_count_violations_and_the_miss_beyond_the_slack():
     low = np.concatenate([0.5 + 3.0 * t, np.full((11, 1), 2.5)], axis=1)  # crosses the first, ends at (3.5, 2.5)
     high = np.concatenate([0.5 + 3.0 * t, np.full((11, 1), 3.6)], axis=1)  # crosses the second, ends at (3.5, 3.6)
     s = candidate_scores(np.stack([low, high]), *floor, *two, goal_xz=near_second)
-    miss = np.maximum(np.linalg.norm(np.stack([low[-1], high[-1]]) - near_second, axis=-1) - GOAL_SLACK_M, 0.0)
+    # the miss is measured from the second table's footprint: (3.5, 2.5) is 0.86 m from it, (3.5, 3.6) 0.5 m
+    miss = np.maximum(np.hypot([0.5, 0.5], [0.7, 0.0]) - GOAL_SLACK_M, 0.0)
     np.testing.assert_allclose(s, [VIOLATION_WEIGHT_M * through, 0.0] + miss)
-    inner = (2.5, 2.9)  # in the first table: it is exempt, the crossing costs nothing, only the miss counts
-    np.testing.assert_allclose(candidate_scores(low[None], *floor, *two, goal_xz=inner),
-                               [np.linalg.norm(low[-1] - inner) - GOAL_SLACK_M])  # fmt: skip
+    inner = (2.5, 2.9)  # in the first table: it is exempt, the crossing costs nothing, and (3.5, 2.5) is beside it
+    np.testing.assert_allclose(candidate_scores(low[None], *floor, *two, goal_xz=inner), [0.0])
+    # a long bed whose far end the goal point is on: stopping at its near end reaches it (measured from the point
+    # it would miss by 1.9 m); a goal with no box within the slack is still measured from the point
+    bed = (np.array([[1.0, 1.0]]), np.array([[1.8, 3.2]]))
+    near_end = np.concatenate([np.full((11, 1), 1.4), 0.2 + 0.4 * t], axis=1)  # ends at (1.4, 0.6), 0.4 m short
+    np.testing.assert_allclose(candidate_scores(near_end[None], *floor, *bed, goal_xz=(1.4, 3.0)), [0.0])
+    np.testing.assert_allclose(candidate_scores(near_end[None], *floor, *bed, goal_xz=(3.4, 0.6)),
+                               [max(2.0 - GOAL_SLACK_M, 0.0)])  # fmt: skip
 
 
 def test_the_cli_mirrors_generation_defaults():

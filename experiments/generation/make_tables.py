@@ -240,15 +240,17 @@ def tables(results: Path) -> str:
                    "violations of those generated; chosen on val):")  # fmt: skip
         out.append("")
         out.append("| run | split | starts | annotations | goal read-out | temperature | guidance | plans (up to) "
-                   "| violation weight (m) | goal acc. | violations | goal head within 0.5 m | seconds |")  # fmt: skip
-        out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+                   "| violation weight (m) | goal miss from | goal acc. | violations | goal head within 0.5 m "
+                   "| seconds |")  # fmt: skip
+        out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in goal_sweep:
             st = r["settings"]
             readout = "true goal (diagnostic)" if r["oracle_goal"] else st["goal_readout"]
             who = "all" if r.get("all_annotations") else "must move"
             out.append(f"| {Path(r['run']).parent.name} | {r['split']} | {r['heading']} | {who} | {readout} | "
                        f"{st['temperature']:g} | {st['guidance']:g} | {st['candidates']} ({st['max_candidates']}) | "
-                       f"{r['violation_weight_m']:g} | {r['goal_accuracy']:.3f} ({r['reached']} / {r['samples']}) | "
+                       f"{r['violation_weight_m']:g} | {st.get('goal_distance', 'point')} | "
+                       f"{r['goal_accuracy']:.3f} ({r['reached']} / {r['samples']}) | "
                        f"{r['scene_violations']:.4f} | {r['head_within_0.5m']:.3f} | {r['seconds']:.0f} |")  # fmt: skip
         out.append("")
     sweep = sorted((_load(p) for p in results.glob("sweep-*.json")), key=lambda r: (r["name"], r["guidance"]))
