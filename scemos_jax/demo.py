@@ -133,7 +133,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     from scemos_jax.data.format import DatasetError, load_dataset, summary_text
     from scemos_jax.evaluation.tokenizer_eval import eval_path, eval_tokenizer_main
     from scemos_jax.features.cache import prepare
-    from scemos_jax.generation import Generator
+    from scemos_jax.generation import GOAL_DISTANCE, Generator
     from scemos_jax.scene.mesh import load_scene_mesh
     from scemos_jax.synth.world import WorldConfig, build_world
     from scemos_jax.training.planner_run import train_planner_main
@@ -265,6 +265,8 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     want = {"planner_step": resolve_step(run / "planner", "planner"), "candidates": cfg.candidates,
             "max_candidates": cfg.max_candidates or None, "select": cfg.select, "goal_readout": cfg.goal_readout,
             "temperature": cfg.temperature}  # fmt: skip
+    if cfg.select == "goal":  # and with the way the plans' goal term is measured now
+        want["goal_distance"] = GOAL_DISTANCE
     for heading in ("gt", "random"):
         path = out / "eval" / f"{heading}.json"
         if not _is_current(path, want):
@@ -366,8 +368,9 @@ SIZES = {
     "demo": DemoConfig(**_LEVERS, planner_steps=400, grounding_rooms=60, candidates=4, max_candidates=16,
                        image_encoder="dinov2-imgfocus+g16", temperature=1.6),
     "demo-plain": DemoConfig(),
-    # on the 60-room world (--rooms 60), from true / random headings: goal accuracy 0.613 / 0.568 and scene
-    # violations 0.013 / 0.016 of the frames with the goal head on the 16 x 16 grid (dinov2-imgfocus+g16) read at its
+    # from true / random headings: goal accuracy 0.721 / 0.577 and scene violations 0.015 / 0.016 of the frames (53.1
+    # min as one command, demo-cpu-rooms60-distinct.json); before texts named one object (distinct_texts=False),
+    # 0.613 / 0.568 and 0.013 / 0.016 with the goal head on the 16 x 16 grid (dinov2-imgfocus+g16) read at its
     # mode and candidates at temperature 1.6 (0.613 / 0.423 and 0.010 / 0.011 with its mean at temperature 1), against
     # 0.468 / 0.351 and 0.011 / 0.004 on the 7 x 7 patches, and 0.234 / 0.135 before the goal-head step and goal
     # selection; on 24 rooms (--rooms 24) 0.545 / 0.409 and 0.027 / 0.017, before all three 0.273 / 0.295 and
