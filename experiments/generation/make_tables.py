@@ -63,6 +63,10 @@ RECIPES = (
 # and the rows evaluated on that run, (row label, file stem)
 BIG_WORLD = "demo-cpu-rooms60"
 DEFAULT_RUN = "demo-cpu-rooms60-distinct"  # `scemos demo --size cpu` as it is now (texts that name one object)
+DEFAULT_RUN_ROWS = (
+    ("the same run, its plans' goal term measured from the goal head's point instead of its object's footprint "
+     "(`GOAL_DISTANCE` before)", "recipe60d-point"),
+)
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
 BIG_WORLD_ROWS = (
     ("the same, up to 64 plans per segment instead of 32", "recipe60-m64"),
@@ -162,6 +166,13 @@ def tables(results: Path) -> str:
     recipes = [(label, list(_evals(results, stem).items())) for label, stem in RECIPES]
     out += _recipe_block(recipes, "`scemos demo --size cpu-goal [--goal-weight W]`, `--size cpu-ground`, "
                          "`--size cpu`: their own 24-room world")  # fmt: skip
+    now = _load(results / f"{DEFAULT_RUN}.json")
+    if now:  # the CPU recipe as it is: its demo run's evaluations, then the rows evaluated on its run
+        command = demo_command(now["config"])
+        rows = [(f"the CPU recipe ({command})", [(h, now["evaluation"][h]) for h in ("gt", "random")])]
+        rows += [(label, list(_evals(results, stem).items())) for label, stem in DEFAULT_RUN_ROWS]
+        out += _recipe_block(rows, f"{command}: its own {now['config']['num_scenes']}-room world, texts that name "
+                             "one object")  # fmt: skip
     big = _load(results / f"{BIG_WORLD}.json")
     if big:  # the CPU recipe on a larger world: its demo run's evaluations, then the rows evaluated on its run
         command = demo_command(big["config"])
@@ -233,7 +244,9 @@ def tables(results: Path) -> str:
         out.append("")
     goal_sweep = sorted((_load(p) for p in results.glob("goal-sweep-*.json")),
                         key=lambda r: (r["run"], r["split"] != "val", bool(r.get("all_annotations")), r["oracle_goal"],
-                                       *(str(v) for v in r["settings"].values()), r["violation_weight_m"]))  # fmt: skip
+                                       tuple(str(v) for k, v in r["settings"].items() if k != "goal_distance"),
+                                       r["violation_weight_m"],
+                                       r["settings"].get("goal_distance", "point")))  # fmt: skip
     if goal_sweep:
         out.append("**Generation settings** (`goal_sweep.py`: generated as `scemos eval generation --select goal` "
                    "does for the annotations that must move, or all; goal accuracy of those that must move, scene "
