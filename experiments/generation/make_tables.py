@@ -166,19 +166,16 @@ def tables(results: Path) -> str:
     recipes = [(label, list(_evals(results, stem).items())) for label, stem in RECIPES]
     out += _recipe_block(recipes, "`scemos demo --size cpu-goal [--goal-weight W]`, `--size cpu-ground`, "
                          "`--size cpu`: their own 24-room world")  # fmt: skip
-    now = _load(results / f"{DEFAULT_RUN}.json")
-    if now:  # the CPU recipe as it is: its demo run's evaluations, then the rows evaluated on its run
-        command = demo_command(now["config"])
-        rows = [(f"the CPU recipe ({command})", [(h, now["evaluation"][h]) for h in ("gt", "random")])]
-        rows += [(label, list(_evals(results, stem).items())) for label, stem in DEFAULT_RUN_ROWS]
-        out += _recipe_block(rows, f"{command}: its own {now['config']['num_scenes']}-room world, texts that name "
-                             "one object")  # fmt: skip
-    big = _load(results / f"{BIG_WORLD}.json")
-    if big:  # the CPU recipe on a larger world: its demo run's evaluations, then the rows evaluated on its run
-        command = demo_command(big["config"])
-        rows = [(f"the CPU recipe ({command})", [(h, big["evaluation"][h]) for h in ("gt", "random")])]
-        rows += [(label, list(_evals(results, stem).items())) for label, stem in BIG_WORLD_ROWS]
-        out += _recipe_block(rows, f"{command}: its own {big['config']['num_scenes']}-room world")
+    # the CPU recipe as it is, then the 60-room run before distinct texts: each demo run's evaluations, then the rows
+    # evaluated on its run
+    for stem, more, world in ((DEFAULT_RUN, DEFAULT_RUN_ROWS, ", texts that name one object"),
+                              (BIG_WORLD, BIG_WORLD_ROWS, "")):  # fmt: skip
+        run = _load(results / f"{stem}.json")
+        if run:
+            command = demo_command(run["config"])
+            rows = [(f"the CPU recipe ({command})", [(h, run["evaluation"][h]) for h in ("gt", "random")])]
+            rows += [(label, list(_evals(results, s).items())) for label, s in more]
+            out += _recipe_block(rows, f"{command}: its own {run['config']['num_scenes']}-room world{world}")
     tf = [_load(p) for p in sorted(results.glob("teacher-forced-*.json"))]
     if tf:
         out.append("**Teacher-forced next-token accuracy** of the planner (`teacher_forced.py`; train rooms against "
