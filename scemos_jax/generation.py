@@ -57,6 +57,7 @@ DEFAULT_REFINE = "horizontal"
 VIOLATION_WEIGHT_M = 4.0
 GOAL_SLACK_M = 0.5
 GOAL_DISTANCE = "footprint"  # what candidate_scores measures a plan's miss from (records written before: "point")
+GOAL_BOXES = "named"  # which box the goal may exempt: one the prompt names (records written before: "any")
 SELECTIONS = ("scene", "goal")  # what candidate selection scores: scene violations alone, or also the goal
 # where the view goal head's attention puts the target: "mode", the mean shift (radius GOAL_MODE_RADIUS_M) from its
 # attention-weighted mean to the mass nearest it, fed to the planner and to candidate selection; "mean", the
@@ -168,18 +169,22 @@ def _crossfade(pos, quat, con, new_pos, new_quat, new_con) -> None:
 # ----------------------------------------------------------------------------------------------- scenes
 
 
-def candidate_scores(pelvis_xz, floor_min, floor_max, boxes_min, boxes_max, goal_xz=None, start_xz=None):
+def candidate_scores(pelvis_xz, floor_min, floor_max, boxes_min, boxes_max, goal_xz=None, start_xz=None,
+                     goal_boxes=None):  # fmt: skip
     """Scores [N] (lower is better) of N candidate segments from their world pelvis paths ``pelvis_xz`` [N, T, 2].
 
     ``VIOLATION_WEIGHT_M`` x the fraction of frames outside the floor rectangle or inside a box footprint
     ([K, 2] each), plus ``max(0, distance - GOAL_SLACK_M)`` when ``goal_xz`` [2] is given. Exempt are the
     boxes that contain ``start_xz`` (the seat a seated start is on) and one box for the goal: the nearest to it
-    within GOAL_SLACK_M (the target; the one it lies in, else the one it lies beside). Only one: a goal between
-    two pieces of furniture does not license walking through the other. The distance is the segment end's to
-    that box's footprint, as the evaluation measures a goal reached (``GOAL_DISTANCE``; to the point itself
-    where no box is that near): a plan that stops at the near end of a bed whose far end the point is on has
-    reached it (on the 60-room recipe's val split from random headings: violations 0.030 -> 0.016 of the
-    frames, goal accuracy 46 -> 45 of 72, against the distance to the point)."""
+    within GOAL_SLACK_M (the target; the one it lies in, else the one it lies beside) among ``goal_boxes`` ([K]
+    bool, the boxes the prompt names: :func:`Scene.named_boxes`; None: any). Only one: a goal between
+    two pieces of furniture does not license walking through the other, and a goal on a sofa does not license
+    sitting on it when the prompt says "take a walk" (on the 60-room recipe's val split from random headings,
+    103 of the 156 violating frames were such walks into a box the prompt did not name). The distance is the
+    segment end's to that box's footprint, as the evaluation measures a goal reached (``GOAL_DISTANCE``; to the
+    point itself where no box is that near): a plan that stops at the near end of a bed whose far end the point
+    is on has reached it (on the 60-room recipe's val split from random headings: violations 0.030 -> 0.016 of
+    the frames, goal accuracy 46 -> 45 of 72, against the distance to the point)."""
     from scemos_jax.evaluation.generation_metrics import footprint_distance, scene_violation_frames
 
     p = np.asarray(pelvis_xz, np.float64)
@@ -192,6 +197,8 @@ def candidate_scores(pelvis_xz, floor_min, floor_max, boxes_min, boxes_max, goal
     if goal_xz is not None and len(lo):
         g = np.asarray(goal_xz, np.float64)
         d = footprint_distance(g[None], lo, hi)
+        if goal_boxes is not None:
+            d = np.where(np.asarray(goal_boxes, bool), d, np.inf)
         # ties (a goal inside overlapping footprints): the box whose centre is nearest
         k = np.lexsort((np.linalg.norm((lo + hi) / 2 - g, axis=-1), d))[0]
         if d[k] <= GOAL_SLACK_M:
@@ -226,10 +233,20 @@ class Scene:
     floor_max: tuple[float, float]
 
     @functools.cached_property
+    def furniture(self) -> list:
+        """The metadata's objects other than the floor and the walls (none without metadata)."""
+        return [] if self.meta is None else [o for o in self.meta.objects if o.label not in ("floor", "wall")]
+
+    @functools.cached_property
     def boxes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Ground-plane footprints of the metadata's furniture (none without metadata): :func:`footprints`."""
-        return footprints([] if self.meta is None else [o for o in self.meta.objects
-                                                        if o.label not in ("floor", "wall")])  # fmt: skip
+        """Ground-plane footprints of :attr:`furniture`: :func:`footprints`."""
+        return footprints(self.furniture)
+
+    def named_boxes(self, text: str) -> np.ndarray:
+        """[K] bool over :attr:`boxes`: the furniture whose label ``text`` names (``synth.texts.names_label``)."""
+        from scemos_jax.synth.texts import names_label
+
+        return np.asarray([names_label(text, o.label) for o in self.furniture], bool)
 
     def check_start(self, x: float, z: float, margin: float = 0.2, furniture: bool = True) -> None:
         """Refuses a start outside the walkable floor (``margin`` m from the walls) or, with ``furniture``,
@@ -243,9 +260,7 @@ class Scene:
             )
         if not furniture or self.meta is None:
             return
-        for o in self.meta.objects:
-            if o.label in ("floor", "wall"):
-                continue
+        for o in self.furniture:
             (x0, _, z0), (x1, _, z1) = o.box_min, o.box_max
             if x0 < x < x1 and z0 < z < z1:
                 # the nearest point just outside the footprint, on the side the start is closest to
@@ -525,6 +540,7 @@ class Generator:
         timings = {"render": 0.0, "encoders": 0.0, "plan": 0.0, "decode": 0.0, "refine": 0.0}
         t = time.perf_counter()
         text_f = self.text_encoder.encode([text.strip()])
+        named = sc.named_boxes(text)
         timings["encoders"] += time.perf_counter() - t
         key = jax.random.key(seed)
         all_pos, all_rot, all_con, planned, starts, views, frames, goals = [], [], [], [], [], [], [], []
@@ -599,7 +615,7 @@ class Generator:
                     break
                 paths = np.stack([w[:, 0, [0, 2]] for w in worlds[len(scores) :]])
                 scores += list(candidate_scores(paths, sc.floor_min, sc.floor_max, *sc.boxes, goal_xz=goal_xz,
-                                                start_xz=(x, z)))  # fmt: skip
+                                                start_xz=(x, z), goal_boxes=named))  # fmt: skip
                 if min(scores) <= 0 or len(scores) + candidates > max_candidates:
                     break
             best = int(np.argmin(scores)) if scores else 0  # the first lowest: the greedy plan on ties

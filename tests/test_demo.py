@@ -78,10 +78,12 @@ def test_demo_redoes_an_evaluation_of_another_planner_step_or_selection(tmp_path
     from scemos_jax.demo import _is_current
 
     path = tmp_path / "gt.json"
-    want = {"planner_step": 2001, "candidates": 8, "max_candidates": 32, "select": "goal", "goal_distance": "footprint"}
+    want = {"planner_step": 2001, "candidates": 8, "max_candidates": 32, "select": "goal", "goal_distance": "footprint",
+            "goal_boxes": "named"}  # fmt: skip
     assert not _is_current(path, want)
     path.write_text(json.dumps({**want, "metrics": {}}))
     assert _is_current(path, want)
-    for k, v in (("planner_step", 2000), ("select", "scene"), ("max_candidates", None), ("goal_distance", None)):
+    for k, v in (("planner_step", 2000), ("select", "scene"), ("max_candidates", None), ("goal_distance", None),
+                 ("goal_boxes", None)):
         path.write_text(json.dumps({**want, k: v}))
         assert not _is_current(path, want), k

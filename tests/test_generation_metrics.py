@@ -415,6 +415,14 @@ def test_candidate_scores_count_violations_and_the_miss_beyond_the_slack():
     np.testing.assert_allclose(candidate_scores(near_end[None], *floor, *bed, goal_xz=(1.4, 3.0)), [0.0])
     np.testing.assert_allclose(candidate_scores(near_end[None], *floor, *bed, goal_xz=(3.4, 0.6)),
                                [max(2.0 - GOAL_SLACK_M, 0.0)])  # fmt: skip
+    # only a box the prompt names can be the goal's: a goal on the table for "take a walk" exempts nothing, so
+    # the crossing violates and the miss is measured from the point; with two tables, the named one is exempt
+    goal_on_table = (3.4, 2.5)
+    walk = candidate_scores(cross[None], *floor, *box, goal_xz=goal_on_table, goal_boxes=[False])[0]
+    np.testing.assert_allclose(walk, VIOLATION_WEIGHT_M * through + max(0.1 - GOAL_SLACK_M, 0.0))
+    s = candidate_scores(np.stack([low, high]), *floor, *two, goal_xz=near_second, goal_boxes=[True, False])
+    to_first = np.hypot([0.5, 0.5], [0.0, 0.6])  # (3.5, 2.5) and (3.5, 3.6) from the first table's footprint
+    np.testing.assert_allclose(s, [0.0, VIOLATION_WEIGHT_M * through] + np.maximum(to_first - GOAL_SLACK_M, 0.0))
 
 
 def test_the_cli_mirrors_generation_defaults():

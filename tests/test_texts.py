@@ -41,3 +41,20 @@ def test_always_color_names_the_colour_and_draws_nothing():
     room = [O(name="c0", label="chair", color_name="red"), O(name="c1", label="chair", color_name="blue"),
             O(name="t0", label="table", color_name="red")]  # fmt: skip
     assert [distinguishing_color(o, room) for o in room] == ["red", "blue", None]
+
+
+def test_names_label_finds_every_text_that_names_its_object():
+    from scemos_jax.synth.texts import names_label
+
+    rng = np.random.default_rng(0)
+    for label in OBJECT_NAMES:
+        for kind in ("walk_to", "sit", "step_up", "lie"):
+            text = describe(kind, rng, label=label, color="red")
+            assert names_label(text, label), (text, label)
+            others = [o for o in OBJECT_NAMES if names_label(text, o)]
+            assert set(others) <= {label, "chair"}, (text, others)  # "take a seat on the couch" says seat
+    for kind in ("walk", "walk_fast", "turn", "idle"):
+        text = describe(kind, rng)
+        assert not any(names_label(text, o) for o in OBJECT_NAMES), text
+    assert names_label("Walk to the COUCH.", "sofa") and not names_label("walk to the chairs", "chair")
+    assert names_label("go to the dining table", "dining_table") and not names_label("go to the table", "bed")

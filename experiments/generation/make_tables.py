@@ -63,10 +63,15 @@ RECIPES = (
 # and the rows evaluated on that run, (row label, file stem)
 BIG_WORLD = "demo-cpu-rooms60"
 DEFAULT_RUN = "demo-cpu-rooms60-distinct"  # `scemos demo --size cpu` as it is now (texts that name one object)
+ANY_BOX = ("the same run, its plans' goal allowed into any box near the goal head's point, not only one the prompt "
+           "names (`GOAL_BOXES` before)")  # fmt: skip
 DEFAULT_RUN_ROWS = (
-    ("the same run, its plans' goal term measured from the goal head's point instead of its object's footprint "
+    (ANY_BOX, "recipe60d-any"),
+    ("that one with its plans' goal term measured from the goal head's point instead of its object's footprint "
      "(`GOAL_DISTANCE` before)", "recipe60d-point"),
 )
+# the same recipe on other seeds (each its own world, cues and stages: `scemos demo --size cpu --seed S`)
+DEFAULT_RUN_SEEDS = (("demo-cpu-rooms60-distinct-seed1", ((ANY_BOX, "recipe60d-s1-any"),)),)
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
 BIG_WORLD_ROWS = (
     ("the same, up to 64 plans per segment instead of 32", "recipe60-m64"),
@@ -100,6 +105,11 @@ SUMMARY_START, SUMMARY_END = "<!-- generation-summary:start -->", "<!-- generati
 DEMO_START, DEMO_END = "<!-- demo-runs:start -->", "<!-- demo-runs:end -->"
 # DemoConfig fields whose default differs from what ran before they existed
 BEFORE_FIELDS = {"goal_readout": "mean", "distinct_texts": False}
+
+
+def _goal_rule(settings: dict) -> str:
+    """How a sweep's plans were scored on their goal (records from before the fields: point, any box)."""
+    return f"{settings.get('goal_distance', 'point')}, {settings.get('goal_boxes', 'any')}"
 
 
 def _load(path: Path):
@@ -168,7 +178,9 @@ def tables(results: Path) -> str:
                          "`--size cpu`: their own 24-room world")  # fmt: skip
     # the CPU recipe as it is, then the 60-room run before distinct texts: each demo run's evaluations, then the rows
     # evaluated on its run
-    for stem, more, world in ((DEFAULT_RUN, DEFAULT_RUN_ROWS, ", texts that name one object"),
+    distinct = ", texts that name one object"
+    for stem, more, world in ((DEFAULT_RUN, DEFAULT_RUN_ROWS, distinct),
+                              *((s, rows, distinct) for s, rows in DEFAULT_RUN_SEEDS),
                               (BIG_WORLD, BIG_WORLD_ROWS, "")):  # fmt: skip
         run = _load(results / f"{stem}.json")
         if run:
@@ -241,17 +253,17 @@ def tables(results: Path) -> str:
         out.append("")
     goal_sweep = sorted((_load(p) for p in results.glob("goal-sweep-*.json")),
                         key=lambda r: (r["run"], r["split"] != "val", bool(r.get("all_annotations")), r["oracle_goal"],
-                                       tuple(str(v) for k, v in r["settings"].items() if k != "goal_distance"),
-                                       r["violation_weight_m"],
-                                       r["settings"].get("goal_distance", "point")))  # fmt: skip
+                                       tuple(str(v) for k, v in r["settings"].items()
+                                             if k not in ("goal_distance", "goal_boxes")),
+                                       r["violation_weight_m"], _goal_rule(r["settings"])))  # fmt: skip
     if goal_sweep:
         out.append("**Generation settings** (`goal_sweep.py`: generated as `scemos eval generation --select goal` "
                    "does for the annotations that must move, or all; goal accuracy of those that must move, scene "
                    "violations of those generated; chosen on val):")  # fmt: skip
         out.append("")
         out.append("| run | split | starts | annotations | goal read-out | temperature | guidance | plans (up to) "
-                   "| violation weight (m) | goal miss from | goal acc. | violations | goal head within 0.5 m "
-                   "| seconds |")  # fmt: skip
+                   "| violation weight (m) | goal miss from, goal box | goal acc. | violations "
+                   "| goal head within 0.5 m | seconds |")  # fmt: skip
         out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in goal_sweep:
             st = r["settings"]
@@ -259,7 +271,7 @@ def tables(results: Path) -> str:
             who = "all" if r.get("all_annotations") else "must move"
             out.append(f"| {Path(r['run']).parent.name} | {r['split']} | {r['heading']} | {who} | {readout} | "
                        f"{st['temperature']:g} | {st['guidance']:g} | {st['candidates']} ({st['max_candidates']}) | "
-                       f"{r['violation_weight_m']:g} | {st.get('goal_distance', 'point')} | "
+                       f"{r['violation_weight_m']:g} | {_goal_rule(st)} | "
                        f"{r['goal_accuracy']:.3f} ({r['reached']} / {r['samples']}) | "
                        f"{r['scene_violations']:.4f} | {r['head_within_0.5m']:.3f} | {r['seconds']:.0f} |")  # fmt: skip
         out.append("")
@@ -452,7 +464,8 @@ def summary(results: Path) -> str:
                    f"| | | {cell('gt')} | {cell('random')} | |")  # fmt: skip
     metrics_cell = lambda m: ", ".join(f"{name} {fmt(_value(m, key))}" for name, key in  # noqa: E731
                                (("goal", "goal_accuracy"), ("violations", "scene_violations"), ("R@1", "r1")))
-    for stem in (DEFAULT_RUN, BIG_WORLD):  # the CPU recipe as it is, then the run the rows below were measured on
+    # the CPU recipe as it is (per seed), then the run the rows below were measured on
+    for stem in (DEFAULT_RUN, *(s for s, _ in DEFAULT_RUN_SEEDS), BIG_WORLD):
         r = _load(results / f"{stem}.json")
         if r:
             n, ev = r["config"]["num_scenes"], r["evaluation"]

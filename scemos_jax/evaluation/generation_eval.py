@@ -30,6 +30,8 @@ Scores (``metrics`` of the JSON; the same for the ground truth itself under ``gr
 - ``scene_violations``: the fraction of all frames whose pelvis is outside the walkable floor rectangle or inside
   the footprint of a wall or a furniture object it is not meant to touch. Meant to be touched: the target, and
   any object whose footprint the ground-truth pelvis enters during the annotation (a seat it gets up from).
+- ``per_sample_goal_distance_m`` / ``per_sample_violation_frames``: per annotation, in the order of the
+  evaluated samples, the final goal distance and the number of violating frames (where the misses lie).
 - ``direction_cosine``: cosine between the generated and the ground-truth ground-plane displacement from start
   to end, over the annotations whose ground truth moves at least 0.5 m (does it go the right way).
 - ``seam_jump_m`` / ``frame_jump_m``: the largest joint displacement (m) from one frame to the next within the
@@ -222,6 +224,7 @@ def _motion_scores(positions: list[np.ndarray], samples: list[Sample], scenes: d
         "direction_cosine": float(np.mean(per["cos"])) if per["cos"] else None,
         "direction_samples": len(per["cos"]),
         "per_sample_goal_distance_m": [round(float(g), 3) for g in goal],
+        "per_sample_violation_frames": [int(v) for v in per["viol"]],
     }
 
 
@@ -262,7 +265,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
                         select: str = "scene", max_candidates: int | None = None,
                         goal_readout: str = "mode", temperature: float = 1.0) -> dict:  # fmt: skip
     """Generates for the split's annotations with the run in ``run`` and scores it (module docstring)."""
-    from scemos_jax.generation import GOAL_DISTANCE, Generator
+    from scemos_jax.generation import GOAL_BOXES, GOAL_DISTANCE, Generator
     from scemos_jax.training.evaluator_run import load_evaluator
 
     t0 = time.perf_counter()
@@ -316,6 +319,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "max_candidates": int(max_candidates or candidates),
         "select": select,
         "goal_distance": GOAL_DISTANCE,  # what select="goal" measures a plan's miss from
+        "goal_boxes": GOAL_BOXES,  # and which box its goal may enter
         "goal_readout": goal_readout,
         "temperature": temperature,
         "guidance": guidance,

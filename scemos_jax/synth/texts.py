@@ -7,6 +7,8 @@ drawn from the given NumPy Generator, so a seeded world gets the same texts ever
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 # Names a person may use for each object label (first = the canonical one).
@@ -63,6 +65,16 @@ def distinguishing_color(obj, objects) -> str | None:
     ambiguous: nothing in the texts tells them apart."""
     same = any(o.label == obj.label and o.name != obj.name for o in objects)
     return obj.color_name if same else None
+
+
+def names_label(text: str, label: str) -> bool:
+    """Whether ``text`` names an object of ``label``: one of its names (:data:`OBJECT_NAMES`; the label itself
+    for labels not listed there) as whole words, case-insensitive. "sit on the couch" names a sofa; "take a
+    walk" names nothing; a label "dining_table" is named by "dining table"."""
+    def words(s: str) -> str:
+        return f" {' '.join(re.findall(r'[a-z0-9]+', s.lower()))} "
+
+    return any(words(n) in words(text) for n in OBJECT_NAMES.get(label, ()) + (label,))
 
 
 def describe(kind: str, rng: np.random.Generator, *, label: str | None = None, color: str | None = None,
