@@ -86,6 +86,20 @@ def test_generate_on_a_user_mesh(gen, tmp_path):
     assert np.isfinite(result.positions).all()
 
 
+def test_a_scene_names_the_furniture_a_prompt_names(run):
+    """Scene.named_boxes: the boxes (in the order of Scene.boxes) whose label the prompt names, by a synonym too."""
+    from scemos_jax.synth.texts import OBJECT_NAMES
+
+    _, ds = run
+    sc = load_scene(ds.scene_ids[0], ds)
+    labels = [o.label for o in sc.furniture]
+    assert len(labels) == len(sc.boxes[0]) > 0 and "wall" not in labels and "floor" not in labels
+    label = labels[0]
+    for text in (f"sit on the {OBJECT_NAMES.get(label, (label,))[-1]}", f"walk to the red {label}"):
+        np.testing.assert_array_equal(sc.named_boxes(text), [lb == label for lb in labels])
+    assert not sc.named_boxes("take a walk").any()
+
+
 def test_candidates_keep_the_plan_that_scores_best(gen, run):
     """candidates=N plans the greedy sequence and N - 1 sampled ones and keeps the best by candidate_scores:
     never worse than the greedy plan alone, one of the sampled ones when it scores better, reproducible."""
