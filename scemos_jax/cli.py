@@ -236,7 +236,7 @@ def _candidate_args(q: argparse.ArgumentParser) -> None:
                         " and out of furniture best")  # fmt: skip
     q.add_argument("--select", default="scene", choices=SELECTIONS,
                    help="with --candidates: score scene violations alone, or also the distance to the goal head's "
-                        "target")  # fmt: skip
+                        "target (whose furniture a plan may enter only when the prompt names it)")  # fmt: skip
     q.add_argument("--max-candidates", type=int, default=None, metavar="M",
                    help="with --candidates N: draw N more plans at a time while the best still leaves the floor or "
                         "enters furniture, up to M in all")  # fmt: skip
