@@ -133,7 +133,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     from scemos_jax.data.format import DatasetError, load_dataset, summary_text
     from scemos_jax.evaluation.tokenizer_eval import eval_path, eval_tokenizer_main
     from scemos_jax.features.cache import prepare
-    from scemos_jax.generation import GOAL_BOXES, GOAL_DISTANCE, Generator
+    from scemos_jax.generation import GOAL_RULE, Generator
     from scemos_jax.scene.mesh import load_scene_mesh
     from scemos_jax.synth.world import WorldConfig, build_world
     from scemos_jax.training.planner_run import train_planner_main
@@ -266,7 +266,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
             "max_candidates": cfg.max_candidates or None, "select": cfg.select, "goal_readout": cfg.goal_readout,
             "temperature": cfg.temperature}  # fmt: skip
     if cfg.select == "goal":  # and with the way the plans' goal term is measured now
-        want["goal_distance"], want["goal_boxes"] = GOAL_DISTANCE, GOAL_BOXES
+        want.update(GOAL_RULE)
     for heading in ("gt", "random"):
         path = out / "eval" / f"{heading}.json"
         if not _is_current(path, want):

@@ -58,6 +58,7 @@ VIOLATION_WEIGHT_M = 4.0
 GOAL_SLACK_M = 0.5
 GOAL_DISTANCE = "footprint"  # what candidate_scores measures a plan's miss from (records written before: "point")
 GOAL_BOXES = "named"  # which box the goal may exempt: one the prompt names (records written before: "any")
+GOAL_RULE = {"goal_distance": GOAL_DISTANCE, "goal_boxes": GOAL_BOXES}  # as records of select="goal" carry them
 SELECTIONS = ("scene", "goal")  # what candidate selection scores: scene violations alone, or also the goal
 # where the view goal head's attention puts the target: "mode", the mean shift (radius GOAL_MODE_RADIUS_M) from its
 # attention-weighted mean to the mass nearest it, fed to the planner and to candidate selection; "mean", the

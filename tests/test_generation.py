@@ -205,7 +205,7 @@ def test_eval_generation_end_to_end(run, evaluator, tmp_path):
     # the ground truth reaches its goals and stays on the walkable floor, off furniture it does not use
     assert gt["goal_accuracy_all"] == 1.0 and gt["goal_accuracy"] in (1.0, None) and gt["scene_violations"] == 0.0
     assert gt["goal_samples"] == m["goal_samples"] == round((1 - gt["goal_at_start"]) * 4)
-    # the per-annotation lists add up to the aggregates
+    # the per-annotation lists agree with the aggregates
     assert len(m["per_sample_goal_distance_m"]) == len(m["per_sample_violation_frames"]) == 4
     assert gt["per_sample_violation_frames"] == [0, 0, 0, 0]
     assert np.mean(np.asarray(m["per_sample_goal_distance_m"]) <= 0.5) == m["goal_accuracy_all"]

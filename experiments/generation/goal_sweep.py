@@ -66,7 +66,7 @@ def sweep(gen, split: str, heading: str, settings: dict, seed: int = 0, oracle_g
     heads = [r["head_error_m"] for r in moving if r["head_error_m"] is not None]
     return {
         "split": split, "heading": heading, "seed": seed, "oracle_goal": oracle_goal,
-        "settings": {**settings, "goal_distance": generation.GOAL_DISTANCE, "goal_boxes": generation.GOAL_BOXES},
+        "settings": {**settings, **generation.GOAL_RULE},
         "planner_step": int(gen.plan_state.step), "all_annotations": everyone, "samples": len(moving),
         "generated": len(rows), "reached": int(reached), "goal_accuracy": reached / max(len(moving), 1),
         "head_within_0.5m": float(np.mean(np.asarray(heads) <= 0.5)) if heads else None,

@@ -265,7 +265,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
                         select: str = "scene", max_candidates: int | None = None,
                         goal_readout: str = "mode", temperature: float = 1.0) -> dict:  # fmt: skip
     """Generates for the split's annotations with the run in ``run`` and scores it (module docstring)."""
-    from scemos_jax.generation import GOAL_BOXES, GOAL_DISTANCE, Generator
+    from scemos_jax.generation import GOAL_RULE, Generator
     from scemos_jax.training.evaluator_run import load_evaluator
 
     t0 = time.perf_counter()
@@ -318,8 +318,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "candidates": int(candidates),
         "max_candidates": int(max_candidates or candidates),
         "select": select,
-        "goal_distance": GOAL_DISTANCE,  # what select="goal" measures a plan's miss from
-        "goal_boxes": GOAL_BOXES,  # and which box its goal may enter
+        **GOAL_RULE,  # what select="goal" measures a plan's miss from, and which box its goal may enter
         "goal_readout": goal_readout,
         "temperature": temperature,
         "guidance": guidance,

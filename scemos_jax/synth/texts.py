@@ -74,7 +74,8 @@ def names_label(text: str, label: str) -> bool:
     def words(s: str) -> str:
         return f" {' '.join(re.findall(r'[a-z0-9]+', s.lower()))} "
 
-    return any(words(n) in words(text) for n in OBJECT_NAMES.get(label, ()) + (label,))
+    said = words(text)
+    return any(words(n) in said for n in OBJECT_NAMES.get(label, ()) + (label,))
 
 
 def describe(kind: str, rng: np.random.Generator, *, label: str | None = None, color: str | None = None,
