@@ -15,6 +15,7 @@ from scemos_jax.demo import SIZES as DEMO_SIZES
 DEFAULT_REFINE = "horizontal"  # = scemos_jax.generation.DEFAULT_REFINE (here so that --help stays instant)
 SELECTIONS = ("scene", "goal")  # = scemos_jax.generation.SELECTIONS
 GOAL_READOUTS = ("mode", "mean")  # = scemos_jax.generation.GOAL_READOUTS
+GOAL_VIEWS = 8  # = scemos_jax.generation.GOAL_VIEWS
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -192,7 +193,7 @@ def cmd_eval_generation(args) -> int:
         name=args.name,
         progress=not args.no_progress, oracle=args.oracle_tokens, oracle_goal=args.oracle_goal,
         candidates=args.candidates, select=args.select, max_candidates=args.max_candidates,
-        goal_readout=args.goal_readout, temperature=args.temperature,
+        goal_readout=args.goal_readout, temperature=args.temperature, goal_views=args.goal_views,
     )  # fmt: skip
 
 
@@ -208,7 +209,7 @@ def cmd_generate(args) -> int:
         guidance=args.guidance, temperature=args.temperature, top_k=args.top_k, greedy=not args.sample,
         image_encoder=args.image_encoder, text_encoder=args.text_encoder, tokenizer=args.tokenizer,
         candidates=args.candidates, select=args.select, max_candidates=args.max_candidates,
-        goal_readout=args.goal_readout,
+        goal_readout=args.goal_readout, goal_views=args.goal_views,
     )  # fmt: skip
 
 
@@ -229,8 +230,8 @@ def cmd_demo(args) -> int:
 
 
 def _candidate_args(q: argparse.ArgumentParser) -> None:
-    """--candidates, --select, --max-candidates, --temperature and --goal-readout of `scemos generate` and `scemos
-    eval generation` (Generator.generate's)."""
+    """--candidates, --select, --max-candidates, --temperature, --goal-readout and --goal-views of `scemos generate`
+    and `scemos eval generation` (Generator.generate's)."""
     q.add_argument("--candidates", type=int, default=1,
                    help="plans per segment (the greedy one + sampled ones), keeping the one that stays on the floor"
                         " and out of furniture best")  # fmt: skip
@@ -246,6 +247,9 @@ def _candidate_args(q: argparse.ArgumentParser) -> None:
     q.add_argument("--goal-readout", default="mode", choices=GOAL_READOUTS,
                    help="where the view goal head's attention puts the target: the mode nearest its mean (fed to "
                         "the planner and to --select goal) or the mean itself")  # fmt: skip
+    q.add_argument("--goal-views", type=int, default=GOAL_VIEWS, metavar="K",
+                   help="ego views, turned by 360/K degrees at a time, that the view goal head reads and pools at "
+                        "each segment's start (1: the planner's view alone)")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -60,6 +60,7 @@ class DemoConfig:
     select: str = "scene"  # what picks the best plan: "scene" violations, or "goal" also the goal head's target
     temperature: float = 1.0  # sampling temperature of the candidates after the greedy plan
     goal_readout: str = "mode"  # where the goal head's attention puts the target (generation.GOAL_READOUTS)
+    goal_views: int = 8  # turned ego views the goal head reads and pools (generation.GOAL_VIEWS)
     # grounding examples for the view goal head (scemos data grounding): rooms x views per room (0: none)
     grounding_rooms: int = 0
     grounding_views: int = 10
@@ -264,7 +265,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
     # generation settings is redone
     want = {"planner_step": resolve_step(run / "planner", "planner"), "candidates": cfg.candidates,
             "max_candidates": cfg.max_candidates or None, "select": cfg.select, "goal_readout": cfg.goal_readout,
-            "temperature": cfg.temperature}  # fmt: skip
+            "goal_views": cfg.goal_views, "temperature": cfg.temperature}  # fmt: skip
     if cfg.select == "goal":  # and with the way the plans' goal term is measured now
         want.update(GOAL_RULE)
     for heading in ("gt", "random"):
@@ -273,7 +274,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
             rec = timed(f"eval_generation_{heading}", lambda h=heading: evaluate_generation(
                 run, ev_dir, samples=cfg.eval_samples or None, seed=cfg.seed, heading=h, name="demo",
                 candidates=cfg.candidates, max_candidates=cfg.max_candidates or None, select=cfg.select,
-                goal_readout=cfg.goal_readout, temperature=cfg.temperature))  # fmt: skip
+                goal_readout=cfg.goal_readout, temperature=cfg.temperature, goal_views=cfg.goal_views))  # fmt: skip
             write_json(path, rec)
         report["evaluation"][heading] = json.loads(path.read_text())
         m = report["evaluation"][heading]["metrics"]
@@ -292,7 +293,8 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict:
         t = time.perf_counter()
         result, sc = gen.generate(test_scene, prompt, segments=2, seed=cfg.seed + k, candidates=cfg.candidates,
                                   max_candidates=cfg.max_candidates or None, select=cfg.select,
-                                  goal_readout=cfg.goal_readout, temperature=cfg.temperature)  # fmt: skip
+                                  goal_readout=cfg.goal_readout, temperature=cfg.temperature,
+                                  goal_views=cfg.goal_views)  # fmt: skip
         files = result.save(out / "generated" / f"{k}", sc)
         end = result.positions[-1, 0, [0, 2]]
         start = result.positions[0, 0, [0, 2]]
@@ -367,8 +369,9 @@ SIZES = {
     # with the goal head on the 16 x 16 patches (12.0 min), 0.211 / 0.105 and 0.001 / 0.003 read at its mode with
     # candidates at temperature 1.6, against 0.105 / 0.105 and 0.001 / 0.001 on the 7 x 7 ones and 0.000 / 0.105 and
     # 0.120 / 0.120 for "demo-plain" (19 annotations; experiments/generation/README.md)
+    # (4 goal views, not 8: each view is a render and an encoding, and 8 would take the demo past 15 minutes)
     "demo": DemoConfig(**_LEVERS, planner_steps=400, grounding_rooms=60, candidates=4, max_candidates=16,
-                       image_encoder="dinov2-imgfocus+g16", temperature=1.6),
+                       image_encoder="dinov2-imgfocus+g16", temperature=1.6, goal_views=4),
     "demo-plain": DemoConfig(),
     # from true / random headings: goal accuracy 0.721 / 0.577 and scene violations 0.015 / 0.016 of the frames (53.1
     # min as one command, demo-cpu-rooms60-distinct.json); before texts named one object (distinct_texts=False),

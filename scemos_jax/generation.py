@@ -65,6 +65,12 @@ SELECTIONS = ("scene", "goal")  # what candidate selection scores: scene violati
 # attention-weighted mean itself (what training fits, and what the planner computes for itself)
 GOAL_READOUTS = ("mode", "mean")
 GOAL_MODE_RADIUS_M = 1.0
+# ego views the view goal head reads at each segment's start, turned by 360 / GOAL_VIEWS degrees at a time and
+# pooled (models/planner.py: GoalGrounding); the planner's decoder sees the first, the body-aligned one. Chosen on
+# the val rooms of the 60-room CPU recipe's two seeds from random headings (goal_readouts.py --views): the mode
+# within 0.5 m of the target for 0.67 / 0.69 / 0.73 / 0.79 (seed 1) and 0.86 / 0.90 / 0.91 / 0.97 (seed 0) of
+# the annotations that must move with 1 / 2 / 4 / 8 views.
+GOAL_VIEWS = 8
 
 
 class GenerationError(ValueError):
@@ -443,11 +449,17 @@ class Generator:
         )  # fmt: skip
         return np.asarray(plan.tokens)
 
+    @property
+    def has_view_goal(self) -> bool:
+        """Whether the planner has a view goal head (``goal_input`` needs one)."""
+        cfg = self.plan_stage.cfg
+        return cfg.goal_head == "view" and cfg.goal_weight > 0
+
     def predicted_goal(self, text_features, image, readout: str = "mode") -> np.ndarray | None:
         """[2] body-frame (x, z) metres where the goal head puts the target (None without a view goal head);
-        ``readout``: one of GOAL_READOUTS."""
-        cfg = self.plan_stage.cfg
-        if cfg.goal_head != "view" or cfg.goal_weight <= 0:  # (goal_input needs both)
+        ``image`` [1, P, D] one view, or [1, K, P, D] K views of the start pose, pooled; ``readout``: one of
+        GOAL_READOUTS."""
+        if not self.has_view_goal:
             return None
         if readout not in GOAL_READOUTS:
             raise GenerationError(f"goal_readout must be one of {GOAL_READOUTS}, got {readout!r}")
@@ -455,6 +467,25 @@ class Generator:
         radius = GOAL_MODE_RADIUS_M if readout == "mode" else None
         goal, _ = self._goal_fn(self.plan_state.params, text, mask, jnp.asarray(image, jnp.float32), radius)
         return np.asarray(goal)[0]
+
+    def views(self, sc: Scene, x: float, z: float, h: float, n: int = 1, timings: dict | None = None):
+        """The renders [n, H, W, 3] uint8 at (x, z) and their planner image inputs [n, P, D]: the view the
+        planner sees from heading ``h``, then (ego views) ``n - 1`` more turned by 360 / n degrees at a time, for
+        the view goal head (``generate(goal_views=n)``). Adds the seconds to ``timings`` "render" / "encoders"."""
+        from scemos_jax.data.planner_data import image_input, pose_channels
+        from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
+
+        t = time.perf_counter()
+        cams = [view_camera(sc.mesh, sc.meta, (x, z), h + 2.0 * np.pi * j / n, **self.render_opts) for j in range(n)]
+        imgs = np.stack([render_bev(sc.mesh, sc.meta, (x, z), camera=c, **self.render_opts) for c in cams])
+        t1 = time.perf_counter()
+        pose = pose_channels(np.tile([[x, z, h]], (n, 1)), np.tile([[x, z]], (n, 1)),
+                             np.array([camera_yaw(c) for c in cams]))  # fmt: skip
+        image = image_input(self.image_encoder.encode(imgs), pose)
+        if timings is not None:
+            timings["render"] += t1 - t
+            timings["encoders"] += time.perf_counter() - t1
+        return imgs, image
 
     @functools.cached_property
     def _goal_fn(self):
@@ -488,6 +519,7 @@ class Generator:
         select: str = "scene",
         max_candidates: int | None = None,
         goal_readout: str = "mode",
+        goal_views: int = GOAL_VIEWS,
     ) -> tuple[GenerationResult, Scene]:
         """Generates ``segments`` segments for ``text`` in ``scene`` (a scene id, a mesh file, or a :class:`Scene`
         already loaded with :func:`load_scene`) from ``start`` = (x, z, heading).
@@ -506,16 +538,14 @@ class Generator:
         (world x, z) replaces the goal head's target for planners that take a goal (a diagnostic: the
         evaluation's true-goal oracle). ``goal_readout`` (GOAL_READOUTS): how the view goal head's attention
         becomes its target; with "mode" that target is fed to the planner in place of its own attention-weighted
-        mean. ``candidates`` > 1: each segment plans the greedy sequence and
+        mean; ``goal_views``: how many ego views, turned by 360 / ``goal_views`` degrees at a time, that head reads
+        and pools (GOAL_VIEWS; 1 with any other view). ``candidates`` > 1: each segment plans the greedy sequence and
         ``candidates - 1`` sampled ones (``temperature``, ``top_k``), decodes them in one batch and keeps the best
         by :func:`candidate_scores`: ``select="scene"`` by scene violations alone, ``"goal"`` also by the distance
         to the goal head's target (or to ``goal_at``). ``max_candidates`` (> ``candidates``): while a segment's best
         plan still scores above 0 (for ``"scene"``: some frame leaves the floor or enters furniture), ``candidates``
         more sampled plans are drawn, decoded and scored, up to ``max_candidates`` plans in all; the best of all
         drawn is kept."""
-        from scemos_jax.data.planner_data import image_input, pose_channels
-        from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
-
         if not isinstance(text, str) or not text.strip():
             raise GenerationError("the prompt is empty: describe the motion, e.g. 'walk to the chair and sit down'")
         if segments < 1:
@@ -530,6 +560,9 @@ class Generator:
             raise GenerationError(f"select must be one of {SELECTIONS}, got {select!r}")
         if goal_readout not in GOAL_READOUTS:
             raise GenerationError(f"goal_readout must be one of {GOAL_READOUTS}, got {goal_readout!r}")
+        if not isinstance(goal_views, (int, np.integer)) or goal_views < 1:
+            raise GenerationError(f"goal_views must be an integer >= 1, got {goal_views!r}")
+        n_views = goal_views if self.has_view_goal and self.render_opts.get("view") == "ego" else 1
         if refine not in (False, True, "all", "horizontal"):
             raise GenerationError(f"refine must be True, False, 'all' or 'horizontal', got {refine!r}")
         sc = scene if isinstance(scene, Scene) else load_scene(scene, self.dataset, self.raster_cell)
@@ -551,21 +584,14 @@ class Generator:
         keep_from = overlap * self.tok_stage.cfg.frames_per_token
         for s in range(segments):
             starts.append((x, z, h))
-            t = time.perf_counter()
-            cam = view_camera(sc.mesh, sc.meta, (x, z), h, **self.render_opts)
-            img = render_bev(sc.mesh, sc.meta, (x, z), camera=cam, **self.render_opts)
-            timings["render"] += time.perf_counter() - t
-            t = time.perf_counter()
-            feats = self.image_encoder.encode(img[None])
-            pose = pose_channels(np.array([[x, z, h]]), np.array([[x, z]]), np.array([camera_yaw(cam)]))
-            image = image_input(feats, pose)
-            timings["encoders"] += time.perf_counter() - t
+            imgs, views_in = self.views(sc, x, z, h, n_views, timings)  # the planner's view, then the turned ones
+            image = views_in[:1]
             t = time.perf_counter()
             prefix = None if s == 0 or not overlap else planned[-1][None, -overlap:]
             told = None
             if goal_at is not None:  # the world point in this segment's body frame
                 told = R.rotate_y(np.array([goal_at[0] - x, 0.0, goal_at[1] - z]), -h)[None, [0, 2]]
-            body_goal = self.predicted_goal(text_f, image, goal_readout)
+            body_goal = self.predicted_goal(text_f, views_in[None] if n_views > 1 else image, goal_readout)
             if told is None and body_goal is not None and goal_readout == "mode" and self.plan_stage.cfg.goal_input:
                 told = body_goal[None]
             if body_goal is None:
@@ -635,7 +661,7 @@ class Generator:
             all_rot.append(np.array(quat[keep:]))
             all_con.append(np.array(con[keep:]))
             planned.append(np.asarray(idx)[0])
-            views.append(img)
+            views.append(imgs[0])
             _, heading = motion.decode_root(raw)
             # the next segment starts at the frame where its first `overlap` tokens (this one's last) begin
             nxt = len(raw) - keep_from if overlap else len(raw) - 1
@@ -668,7 +694,8 @@ class Generator:
 
 def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guidance=2.0, temperature=1.0,
                   top_k=None, greedy=True, image_encoder=None, text_encoder=None, tokenizer=None,
-                  candidates=1, select="scene", max_candidates=None, goal_readout="mode") -> int:  # fmt: skip
+                  candidates=1, select="scene", max_candidates=None, goal_readout="mode",
+                  goal_views=GOAL_VIEWS) -> int:  # fmt: skip
     """What ``scemos generate`` runs; prints the written files and per-stage timings."""
     from scemos_jax.features.encoders import make_image_encoder, make_text_encoder
 
@@ -679,7 +706,8 @@ def generate_main(run, scene, text, out, *, start=None, segments=1, seed=0, guid
     )
     result, sc = gen.generate(scene, text, start=start, segments=segments, seed=seed, guidance=guidance,
                               temperature=temperature, top_k=top_k, greedy=greedy, candidates=candidates,
-                              select=select, max_candidates=max_candidates, goal_readout=goal_readout)  # fmt: skip
+                              select=select, max_candidates=max_candidates, goal_readout=goal_readout,
+                              goal_views=goal_views)  # fmt: skip
     files = result.save(out, sc)
     print(f"generated {len(result.positions)} frames for {result.text!r} in {result.scene}")
     for k, v in files.items():

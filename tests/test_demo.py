@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 
 from scemos_jax.config import load_config
-from scemos_jax.demo import PLANNER_FIELDS, SIZES, _exp
-from scemos_jax.generation import GOAL_READOUTS, SELECTIONS
+from scemos_jax.demo import PLANNER_FIELDS, SIZES, DemoConfig, _exp
+from scemos_jax.generation import GOAL_READOUTS, GOAL_VIEWS, SELECTIONS
 from scemos_jax.models.planner import PlannerConfig
 from scemos_jax.scene.bev import VIEWS
 
@@ -28,8 +28,9 @@ def test_demo_sizes_name_configs_that_build(size, tmp_path, monkeypatch):
     # the goal head is tuned on the grounding rooms (and more), and the goal selection needs a view goal head
     assert not cfg.goal_tune_steps or cfg.grounding_rooms
     assert cfg.select in SELECTIONS and (cfg.select == "scene" or cfg.goal_head == "view")
-    assert cfg.goal_readout in GOAL_READOUTS and cfg.temperature > 0
+    assert cfg.goal_readout in GOAL_READOUTS and cfg.temperature > 0 and cfg.goal_views >= 1
     assert dataclasses.replace(cfg, seed=3).seed == 3
+    assert DemoConfig().goal_views == GOAL_VIEWS
 
 
 def test_demo_rooms_flag_sets_the_world_size(monkeypatch):
@@ -57,10 +58,12 @@ def test_results_table_names_a_demo_run_by_its_command(monkeypatch):
     # a report from before a field existed ran as BEFORE_FIELDS says: worlds before distinct texts
     old = {k: v for k, v in dataclasses.asdict(SIZES["cpu"]).items() if k != "distinct_texts"}
     assert demo_command(old) == "`scemos demo --size cpu` with distinct_texts=False"
+    old = {k: v for k, v in dataclasses.asdict(SIZES["cpu"]).items() if k != "goal_views"}  # one view then
+    assert demo_command(old) == "`scemos demo --size cpu` with goal_views=1"
 
 
 def test_demo_refuses_to_resume_another_world(tmp_path):
-    from scemos_jax.demo import DemoConfig, run_demo
+    from scemos_jax.demo import run_demo
     from scemos_jax.synth.world import WorldConfig, build_world
 
     build_world(tmp_path / "world", WorldConfig(num_scenes=3, sequences_per_scene=1), seed=0, progress=False)

@@ -430,4 +430,4 @@ def test_the_cli_mirrors_generation_defaults():
     from scemos_jax import cli, generation
 
     assert cli.SELECTIONS == generation.SELECTIONS and cli.DEFAULT_REFINE == generation.DEFAULT_REFINE
-    assert cli.GOAL_READOUTS == generation.GOAL_READOUTS
+    assert cli.GOAL_READOUTS == generation.GOAL_READOUTS and cli.GOAL_VIEWS == generation.GOAL_VIEWS

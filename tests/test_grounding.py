@@ -165,28 +165,40 @@ def test_tiny_planner_trains_the_view_head_on_grounding_examples(world, ground_r
 
 def test_generation_reports_the_goal_head_and_takes_a_told_goal(world, ground_run):
     """Each segment records where the goal head put the target (world x, z: the start plus the body-frame
-    prediction turned by the heading): by default the attention's mode, which the planner is then fed (the same
-    plan as telling it that point with ``goal_at``), or with ``goal_readout="mean"`` the attention-weighted mean
-    the planner computes for itself; ``goal_at`` replaces it in the decoder (the evaluation's --oracle-goal)."""
-    from scemos_jax.data.planner_data import image_input
-    from scemos_jax.generation import GOAL_MODE_RADIUS_M, GenerationError, Generator
+    prediction turned by the heading): by default the mode of its attention pooled over GOAL_VIEWS ego views
+    turned by 360 / GOAL_VIEWS degrees at a time, which the planner is then fed (the same plan as telling it that
+    point with ``goal_at``); with ``goal_views=1`` the mode of the planner's own view, with ``goal_readout="mean"``
+    the attention-weighted mean the planner computes for itself; ``goal_at`` replaces it in the decoder (the
+    evaluation's --oracle-goal)."""
+    from scemos_jax.data.planner_data import image_input, pose_channels
+    from scemos_jax.generation import GOAL_MODE_RADIUS_M, GOAL_VIEWS, GenerationError, Generator
     from scemos_jax.models.planner import MotionPlanner
     from scemos_jax.rotations import rotate_y
+    from scemos_jax.scene.bev import camera_yaw, render_bev, view_camera
 
     gen = Generator.load(ground_run)
     scene = world["ds"].scenes[0].id
-    result, _ = gen.generate(scene, "walk to the chair", start=None, segments=2, seed=0)
-    mean, _ = gen.generate(scene, "walk to the chair", start=tuple(result.starts[0]), seed=0, goal_readout="mean")
+    result, sc = gen.generate(scene, "walk to the chair", start=None, segments=2, seed=0)
+    start = tuple(result.starts[0])
+    one, _ = gen.generate(scene, "walk to the chair", start=start, seed=0, goal_views=1)
+    mean, _ = gen.generate(scene, "walk to the chair", start=start, seed=0, goal_readout="mean", goal_views=1)
     assert result.goals.shape == (2, 2) and np.isfinite(result.goals).all()
-    x, z, h = result.starts[0]
-    image = image_input(gen.image_encoder.encode(result.bev[0][None]), np.array([[0.0, 1.0, 0.0, 0.0]], np.float32))
+    np.testing.assert_array_equal(one.bev[0], result.bev[0])  # the planner's view is the body-aligned one
+    x, z, h = start
     tf = gen.text_encoder.encode(["walk to the chair"])
-    for got, radius in ((result, GOAL_MODE_RADIUS_M), (mean, None)):
+    cams = [view_camera(sc.mesh, sc.meta, (x, z), h + 2 * np.pi * j / GOAL_VIEWS, **gen.render_opts)
+            for j in range(GOAL_VIEWS)]  # fmt: skip
+    imgs = np.stack([render_bev(sc.mesh, sc.meta, (x, z), camera=c, **gen.render_opts) for c in cams])
+    pose = pose_channels(np.tile([start], (GOAL_VIEWS, 1)), np.tile([[x, z]], (GOAL_VIEWS, 1)),
+                         np.array([camera_yaw(c) for c in cams]))  # fmt: skip
+    views = image_input(gen.image_encoder.encode(imgs), pose)
+    for got, image, radius in ((result, views[None], GOAL_MODE_RADIUS_M), (one, views[:1], GOAL_MODE_RADIUS_M),
+                               (mean, views[:1], None)):  # fmt: skip
         body, _ = gen.plan_stage.model.apply({"params": gen.plan_state.params}, tf.tokens, tf.mask, image, radius,
                                              method=MotionPlanner.predict_goal)  # fmt: skip
         w = rotate_y(np.array([float(body[0, 0]), 0.0, float(body[0, 1])]), float(h))
         np.testing.assert_allclose(got.goals[0], [x + w[0], z + w[2]], atol=1e-3)
-    start = tuple(result.starts[0])
+    assert np.linalg.norm(result.goals[0] - one.goals[0]) > 1e-3  # the turned views moved it
     fed, _ = gen.generate(scene, "walk to the chair", start=start, seed=0, goal_readout="mean",
                           goal_at=tuple(result.goals[0]))  # fmt: skip
     np.testing.assert_array_equal(fed.tokens[0], result.tokens[0])
@@ -196,6 +208,8 @@ def test_generation_reports_the_goal_head_and_takes_a_told_goal(world, ground_ru
     assert told.positions.shape == same.positions.shape
     with pytest.raises(GenerationError, match="goal_readout"):
         gen.generate(scene, "walk to the chair", start=start, goal_readout="peak")
+    with pytest.raises(GenerationError, match="goal_views"):
+        gen.generate(scene, "walk to the chair", start=start, goal_views=0)
 
 
 def test_cli_writes_a_grounding_file(tmp_path, capsys):

@@ -549,6 +549,67 @@ def test_attention_mode_moves_from_the_mean_to_the_nearest_mass():
     np.testing.assert_array_equal(np.asarray(attention_mode(att, table, far, 1.0)), np.asarray(far))
 
 
+def test_goal_head_pools_turned_views_in_the_body_frame():
+    """predict_goal on [B, K, P, D] views of one start pose: one view equals the single-view head (mean and
+    mode); K views' pooled mean is the mean of their body-frame goals (1 / K each); views turned by 90 degrees at
+    a time that show the same floor (each patch's feature where the first view saw its floor point) give the
+    first view's goal; attention_mode with a table per row equals it row by row."""
+    from scemos_jax.models.planner import attention_mode, ego_patch_floor_xz, view_to_body
+
+    cfg = tiny(goal_weight=1.0, goal_head="view", image_patches=9, cond_drop_prob=0.0)
+    model, params = init(cfg)
+    params["grounding"]["patch_xz"] = jnp.asarray(ego_patch_floor_xz(3))  # the ego view's grid (init's table)
+    text, mask, image = inputs(cfg)
+    rng = np.random.default_rng(0)
+    image = np.asarray(image).copy()
+
+    def pose(rel, d=None):  # pose channels [B, 1, 4]: the body's heading minus the camera's yaw, the offset
+        d = np.zeros((B, 2)) if d is None else d
+        return np.concatenate([np.sin(rel)[:, None], np.cos(rel)[:, None], d], -1)[:, None].astype(np.float32)
+
+    rel = rng.uniform(-np.pi, np.pi, B)
+    image[..., -4:] = pose(rel)
+
+    def head(img, radius=None):
+        g, att = model.apply({"params": params}, text, mask, jnp.asarray(img, jnp.float32), radius,
+                             method=MotionPlanner.predict_goal)  # fmt: skip
+        return np.asarray(g), np.asarray(att)
+
+    for radius in (None, 1.0):
+        np.testing.assert_allclose(head(image[:, None], radius)[0], head(image, radius)[0], atol=1e-5)
+    # K views with poses of their own: the pooled mean is the mean of the views' body-frame means
+    others = [np.concatenate([rng.standard_normal(image[..., :-4].shape).astype(np.float32),
+                              np.broadcast_to(pose(rng.uniform(-np.pi, np.pi, B), rng.uniform(-0.2, 0.2, (B, 2))),
+                                              image[..., -4:].shape)], -1) for _ in range(3)]  # fmt: skip
+    views = np.stack([image, *others], axis=1)
+    pooled, att = head(views)
+    assert att.shape == (B, 4, 9) and np.allclose(att.sum(-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(pooled, np.mean([head(views[:, j])[0] for j in range(4)], axis=0), atol=1e-5)
+    # turned views of the same floor: patch q of the view turned by j x 90 degrees sees the floor point of
+    # patch perm[q] of the first one
+    table = jnp.asarray(ego_patch_floor_xz(3))[None]
+    body0 = np.asarray(view_to_body(table, jnp.asarray(image[:, :1, -4:])))  # [B, 9, 2]
+    turned = [image]
+    for j in (1, 2, 3):
+        img = image.copy()
+        img[..., -4:] = pose(rel - j * np.pi / 2)
+        body = np.asarray(view_to_body(table, jnp.asarray(img[:, :1, -4:])))
+        for b in range(B):
+            perm = np.argmin(np.linalg.norm(body[b][:, None] - body0[b][None], axis=-1), axis=1)
+            np.testing.assert_allclose(body[b], body0[b][perm], atol=1e-4)  # the premise: the turn permutes
+            img[b, :, :-4] = image[b, perm, :-4]
+        np.testing.assert_allclose(head(img)[0], head(image)[0], atol=1e-4)
+        turned.append(img)
+    for radius in (None, 1.0):
+        np.testing.assert_allclose(head(np.stack(turned, axis=1), radius)[0], head(image, radius)[0], atol=1e-4)
+    # attention_mode with a table per row
+    tables = jnp.asarray(rng.uniform(-3, 3, (B, 12, 2)), jnp.float32)
+    a = jax.nn.softmax(jnp.asarray(3.0 * rng.standard_normal((B, 12)), jnp.float32), axis=-1)
+    start = jnp.einsum("bp,bpd->bd", a, tables)
+    rows = [np.asarray(attention_mode(a[b : b + 1], tables[b], start[b : b + 1], 1.0))[0] for b in range(B)]
+    np.testing.assert_allclose(np.asarray(attention_mode(a, tables, start, 1.0)), rows, atol=1e-5)
+
+
 def _ground_batch(cfg, n=32, seed=0):
     """Images whose patch under the goal's floor point carries a marker feature, texts that are noise: the
     head must find the marked patch (rows get the identity pose)."""

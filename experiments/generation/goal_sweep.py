@@ -88,6 +88,7 @@ def run_args(doc: str) -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     p = run_args(__doc__)
     p.add_argument("--goal-readout", default="mode", choices=GOAL_READOUTS)
+    p.add_argument("--goal-views", type=int, default=generation.GOAL_VIEWS)
     p.add_argument("--temperature", type=float, default=1.0)
     p.add_argument("--guidance", type=float, default=2.0)
     p.add_argument("--candidates", type=int, default=8)
@@ -103,8 +104,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
     generation.VIOLATION_WEIGHT_M = a.violation_weight  # candidate_scores reads it at each call
-    settings = {"goal_readout": a.goal_readout, "temperature": a.temperature, "guidance": a.guidance,
-                "candidates": a.candidates, "max_candidates": a.max_candidates}  # fmt: skip
+    settings = {"goal_readout": a.goal_readout, "goal_views": a.goal_views, "temperature": a.temperature,
+                "guidance": a.guidance, "candidates": a.candidates, "max_candidates": a.max_candidates}  # fmt: skip
     rec = sweep(Generator.load(a.run), a.split, a.heading, settings, a.seed, a.oracle_goal, a.all, a.max_frames)
     rec = {"run": str(a.run), "violation_weight_m": a.violation_weight, **rec}
     fileio.write_json(a.out, rec)

@@ -5,8 +5,8 @@
 Reads ``<row>-<gt|random>.json`` (scemos eval generation), ``evaluator-test.json`` (scemos eval evaluator),
 ``tokenizer-<row>-test[-refined].json`` (scemos eval tokenizer [--refiner]), ``curve-*.json`` (curves.py) and
 ``teacher-forced-*.json`` (teacher_forced.py), ``sweep-*.json`` (evaluations at other guidance scales),
-``goal-readouts-*.json`` (goal_readouts.py), ``goal-sweep-*.json`` (goal_sweep.py),
-``recipe-cpu[-goal|-goal4]-<gt|random>.json`` (``scemos demo --size cpu-goal --goal-weight 0|1|4``),
+``goal-readouts-*.json`` (goal_readouts.py), ``goal-views-*.json`` (goal_views.py), ``goal-sweep-*.json``
+(goal_sweep.py), ``recipe-cpu[-goal|-goal4]-<gt|random>.json`` (``scemos demo --size cpu-goal --goal-weight 0|1|4``),
 ``recipe-cpu-every*`` (the planner's goal in every token, token corruption, the best of N plans; the last is
 ``scemos demo --size cpu``) and
 ``recipe-cpu-ground[-oracle-goal]-<gt|random>.json`` (the CPU recipe's planner with the view goal head, grounding
@@ -65,13 +65,18 @@ BIG_WORLD = "demo-cpu-rooms60"
 DEFAULT_RUN = "demo-cpu-rooms60-distinct"  # `scemos demo --size cpu` as it is now (texts that name one object)
 ANY_BOX = ("the same run, its plans' goal allowed into any box near the goal head's point, not only one the prompt "
            "names (`GOAL_BOXES` before)")  # fmt: skip
+ONE_VIEW = ("the same run, its goal head reading the planner's view alone (`--goal-views 1`, before), not 8 views "
+            "turned by 45 degrees at a time")  # fmt: skip
 DEFAULT_RUN_ROWS = (
+    (ONE_VIEW, "recipe60d-v1"),
     (ANY_BOX, "recipe60d-any"),
     ("that one with its plans' goal term measured from the goal head's point instead of its object's footprint "
      "(`GOAL_DISTANCE` before)", "recipe60d-point"),
 )
 # the same recipe on other seeds (each its own world, cues and stages: `scemos demo --size cpu --seed S`)
-DEFAULT_RUN_SEEDS = (("demo-cpu-rooms60-distinct-seed1", ((ANY_BOX, "recipe60d-s1-any"),)),)
+DEFAULT_RUN_SEEDS = (
+    ("demo-cpu-rooms60-distinct-seed1", ((ONE_VIEW, "recipe60d-s1-v1"), (ANY_BOX, "recipe60d-s1-any"))),
+)
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
 BIG_WORLD_ROWS = (
     ("the same, up to 64 plans per segment instead of 32", "recipe60-m64"),
@@ -104,7 +109,7 @@ SUMMARY = (
 SUMMARY_START, SUMMARY_END = "<!-- generation-summary:start -->", "<!-- generation-summary:end -->"
 DEMO_START, DEMO_END = "<!-- demo-runs:start -->", "<!-- demo-runs:end -->"
 # DemoConfig fields whose default differs from what ran before they existed
-BEFORE_FIELDS = {"goal_readout": "mean", "distinct_texts": False}
+BEFORE_FIELDS = {"goal_readout": "mean", "distinct_texts": False, "goal_views": 1}
 
 
 def _goal_rule(settings: dict) -> str:
@@ -251,6 +256,23 @@ def tables(results: Path) -> str:
             out.append(f"| {Path(r['run']).parent.name} | {r['split']} | {r['heading']} | {r['annotations']} "
                        f"({r['moving']}) | " + " | ".join(cells) + " |")  # fmt: skip
         out.append("")
+    views = [_load(p) for p in sorted(results.glob("goal-views-*.json"))]
+    if views:
+        out.append("**Reading the goal head from turned views** (`goal_views.py`: at the start of each annotation "
+                   "that must move, the goal head reads K ego views turned by 360 / K degrees at a time and pools "
+                   "them, as `scemos generate --goal-views K` does; the fraction whose pooled mode / mean lies within "
+                   "0.5 m of the target's centre, and the mode's mean error):")  # fmt: skip
+        out.append("")
+        counts = list(views[0]["views"])
+        heads = [f"{k} view" + "s" * (k != "1") for k in counts]
+        out.append("| run | split | starts | must move | " + " | ".join(heads) + " |")
+        out.append("|---|---|---|---|" + "---|" * len(counts))
+        for r in views:
+            cells = [f"{v['mode']['within_0.5m']:.3f} / {v['mean']['within_0.5m']:.3f} ({v['mode']['mean_m']:.2f} m)"
+                     for v in r["views"].values()]  # fmt: skip
+            out.append(f"| {Path(r['run']).parent.name} | {r['split']} | {r['heading']} | {r['moving']} | "
+                       + " | ".join(cells) + " |")  # fmt: skip
+        out.append("")
     goal_sweep = sorted((_load(p) for p in results.glob("goal-sweep-*.json")),
                         key=lambda r: (r["run"], r["split"] != "val", bool(r.get("all_annotations")), r["oracle_goal"],
                                        tuple(str(v) for k, v in r["settings"].items()
@@ -395,12 +417,12 @@ def closest_size(config: dict) -> tuple[str, dict]:
     def diff(name):
         size = dataclasses.asdict(SIZES[name])
         return {k: v for k, v in config.items() if k != "seed" and size.get(k) != v
-                and (k != "goal_readout" or config["goal_head"] == "view")}  # fmt: skip
+                and (k not in ("goal_readout", "goal_views") or config["goal_head"] == "view")}  # fmt: skip
 
     # the recipe's fields decide, not its world's size (--rooms), image encoder or generation settings (ties: the
     # size defined first)
     name = min(SIZES, key=lambda n: len(diff(n).keys() - {"num_scenes", "image_encoder", "temperature",
-                                                          "goal_readout"}))  # fmt: skip
+                                                          "goal_readout", "goal_views"}))  # fmt: skip
     return name, diff(name)
 
 
@@ -451,7 +473,7 @@ def summary(results: Path) -> str:
         # the recipe as seed 0's rows ran it: before the goal-head step, plans picked by scene violations
         before_tune = not r["config"].get("goal_tune_steps") and r["config"].get("select", "scene") == "scene"
         free = {"num_scenes", "candidates", "max_candidates", "goal_tune_steps", "goal_tune_rooms", "select",
-                "image_encoder", "goal_readout", "temperature", "distinct_texts"}  # fmt: skip
+                "image_encoder", "goal_readout", "temperature", "distinct_texts", "goal_views"}  # fmt: skip
         if r["config"]["seed"] and name == "cpu" and set(diff) <= free and before_tune and same:
             runs.append((r["config"]["seed"], {h: e["metrics"] for h, e in r["evaluation"].items()}))
     runs = [(seed, m) for seed, m in runs if len(m) == 2]

@@ -263,10 +263,13 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
                         name: str | None = None, progress: bool = True, generator=None,
                         oracle: bool = False, oracle_goal: bool = False, candidates: int = 1,
                         select: str = "scene", max_candidates: int | None = None,
-                        goal_readout: str = "mode", temperature: float = 1.0) -> dict:  # fmt: skip
+                        goal_readout: str = "mode", temperature: float = 1.0,
+                        goal_views: int | None = None) -> dict:  # fmt: skip
     """Generates for the split's annotations with the run in ``run`` and scores it (module docstring)."""
-    from scemos_jax.generation import GOAL_RULE, Generator
+    from scemos_jax.generation import GOAL_RULE, GOAL_VIEWS, Generator
     from scemos_jax.training.evaluator_run import load_evaluator
+
+    goal_views = GOAL_VIEWS if goal_views is None else goal_views
 
     t0 = time.perf_counter()
     gen = generator or Generator.load(run)
@@ -287,7 +290,8 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
                                  seed=seed + k, guidance=guidance, refine=refine, allow_inside=True,
                                  tokens=toks, goal_at=target if oracle_goal else None,
                                  candidates=candidates, select=select, max_candidates=max_candidates,
-                                 goal_readout=goal_readout, temperature=temperature)  # fmt: skip
+                                 goal_readout=goal_readout, temperature=temperature,
+                                 goal_views=goal_views)  # fmt: skip
         if target is not None and result.goals is not None and np.isfinite(result.goals[0]).all():
             head_err.append(float(np.linalg.norm(result.goals[0] - target)))
         gen_pos.append(np.asarray(result.positions, np.float64))
@@ -320,6 +324,7 @@ def evaluate_generation(run: str | Path, evaluator: str | Path, *, split: str = 
         "select": select,
         **GOAL_RULE,  # what select="goal" measures a plan's miss from, and which box its goal may enter
         "goal_readout": goal_readout,
+        "goal_views": int(goal_views),
         "temperature": temperature,
         "guidance": guidance,
         "seed": seed,
@@ -379,13 +384,14 @@ def markdown_rows(record: dict, ground_truth: bool = True) -> str:
 def eval_generation_main(run, evaluator, out, *, split="test", samples=None, seed=0, heading="gt", refine="horizontal",
                          guidance=2.0, name=None, progress=True, oracle=False, oracle_goal=False,
                          candidates=1, select="scene", max_candidates=None, goal_readout="mode",
-                         temperature=1.0) -> int:  # fmt: skip
+                         temperature=1.0, goal_views=None) -> int:  # fmt: skip
     """What ``scemos eval generation`` runs: writes ``out`` (JSON) and ``out`` with ``.md`` (the table rows)."""
     record = evaluate_generation(run, evaluator, split=split, samples=samples, seed=seed, heading=heading,
                                  refine=refine, guidance=guidance, name=name, progress=progress,
                                  oracle=oracle, oracle_goal=oracle_goal, candidates=candidates,
                                  select=select, max_candidates=max_candidates,
-                                 goal_readout=goal_readout, temperature=temperature)  # fmt: skip
+                                 goal_readout=goal_readout, temperature=temperature,
+                                 goal_views=goal_views)  # fmt: skip
     out = Path(out)
     fileio.write_json(out, record)
     table = markdown_header() + "\n" + markdown_rows(record) + "\n"

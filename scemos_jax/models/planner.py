@@ -312,24 +312,26 @@ def ego_patch_floor_xz(grid: int, half_width: float = EGO_HALF_WIDTH_M) -> np.nd
 
 
 def view_to_body(xz, pose):
-    """Points [B, 2] of the view's frame to the body frame of the start pose, from the pose channels [B, 4]
-    ``sin(h - yaw), cos(h - yaw), dx, dz`` (data/planner_data.py): ``rotate_y(p - d, -(h - yaw))``."""
-    sn, cs = pose[:, 0], pose[:, 1]
-    x, z = xz[:, 0] - pose[:, 2], xz[:, 1] - pose[:, 3]
+    """Points [..., 2] of the view's frame to the body frame of the start pose, from the pose channels [..., 4]
+    ``sin(h - yaw), cos(h - yaw), dx, dz`` (data/planner_data.py; broadcast against the points):
+    ``rotate_y(p - d, -(h - yaw))``."""
+    sn, cs = pose[..., 0], pose[..., 1]
+    x, z = xz[..., 0] - pose[..., 2], xz[..., 1] - pose[..., 3]
     return jnp.stack([cs * x - sn * z, sn * x + cs * z], axis=-1)
 
 
 def attention_mode(att, table, start, radius: float, iters: int = GOAL_MODE_ITERS):
     """Mean shift over the patch positions: from ``start`` [B, 2], ``iters`` times the attention-weighted mean of
-    the patches ``table`` [P, 2] within ``radius`` of the current point (``att`` [B, P]); a point with no weight
-    within reach stays. The soft read-out ``att @ table`` lands between two objects the attention splits
-    over; this one moves to the mass nearest it, and it equals the soft one where the attention lies within
-    ``radius`` of its mean."""
+    the patches ``table`` ([P, 2], or [B, P, 2] a table per row) within ``radius`` of the current point (``att``
+    [B, P]); a point with no weight within reach stays. The soft read-out ``att @ table`` lands between two objects
+    the attention splits over; this one moves to the mass nearest it, and it equals the soft one where the
+    attention lies within ``radius`` of its mean."""
+    table = jnp.broadcast_to(table, (att.shape[0], *table.shape[-2:]))
 
     def step(m, _):
-        w = jnp.where(jnp.sum((table[None] - m[:, None]) ** 2, axis=-1) <= radius**2, att, 0.0)  # [B, P]
+        w = jnp.where(jnp.sum((table - m[:, None]) ** 2, axis=-1) <= radius**2, att, 0.0)  # [B, P]
         total = jnp.sum(w, axis=-1, keepdims=True)
-        return jnp.where(total > 0, (w @ table) / jnp.where(total > 0, total, 1.0), m), None
+        return jnp.where(total > 0, jnp.einsum("bp,bpd->bd", w, table) / jnp.where(total > 0, total, 1.0), m), None
 
     return jax.lax.scan(step, start, None, length=iters)[0]
 
@@ -342,7 +344,15 @@ class GoalGrounding(nn.Module):
     (a learned [P, 2] table initialised to :func:`ego_patch_floor_xz`), and the pose channels turn the point
     from the view's frame into the body frame. Returns (goal [B, 2] in units of GOAL_SCALE_M, attention [B, P]).
     The bottleneck (a dot product per patch, positions shared by all rooms) is what lets it work in rooms it
-    never saw: it must recognise the named object in a patch, not remember where a room keeps it."""
+    never saw: it must recognise the named object in a patch, not remember where a room keeps it.
+
+    ``image`` [B, K, P, D]: K views of each row's start pose (ego views turned by any angles; their pose channels
+    say how). The head reads each alone; their attentions, 1 / K each, are pooled over all K x P patches at their
+    body-frame floor points, and the goal is the pooled mean (or its mode). Attention [B, K, P]. A view turned by
+    360 / K degrees at a time shows every object from K sides and at K places in the image, and the pooled mode
+    is where most of them agree (the 60-room CPU recipe's val rooms from random headings, 8 views: the target's
+    centre within 0.5 m of the mode for 0.79 / 0.97 of the annotations that must move on the two seeds' worlds,
+    against 0.67 / 0.86 from the one view; experiments/generation/goal_readouts.py --views)."""
 
     cfg: PlannerConfig
     width: int = 128
@@ -355,6 +365,10 @@ class GoalGrounding(nn.Module):
         if text.ndim == 3:
             w = text_mask.astype(jnp.float32)[..., None]
             text = jnp.sum(text * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
+        views = image.shape[1] if image.ndim == 4 else None
+        if views is not None:  # every view a row of its own
+            text = jnp.repeat(text, views, axis=0)
+            image = image.reshape(-1, *image.shape[2:])
         image = (image[:, c.image_patches :] if c.goal_patches else image).astype(jnp.float32)  # the head's grid
         feats, pose = image[..., :-POSE_CHANNELS], image[:, 0, -POSE_CHANNELS:]
         q = nn.Dense(self.key_dim, name="q2")(nn.gelu(nn.Dense(self.width, name="q1")(LayerNorm(name="q_ln")(text))))
@@ -362,10 +376,18 @@ class GoalGrounding(nn.Module):
         att = jax.nn.softmax(jnp.einsum("bd,bpd->bp", q, k) / np.sqrt(self.key_dim), axis=-1)
         grid = math.isqrt(c.goal_grid_patches)
         table = self.param("patch_xz", lambda _: jnp.asarray(ego_patch_floor_xz(grid)))
-        xz = att @ table
+        if views is None:
+            xz = att @ table
+            if mode_radius is not None:
+                xz = attention_mode(att, table, xz, mode_radius)
+            return view_to_body(xz, pose) / GOAL_SCALE_M, att
+        b, p = att.shape[0] // views, att.shape[1]
+        points = view_to_body(table[None], pose[:, None]).reshape(b, views * p, 2)  # every patch, body frame
+        pooled = att.reshape(b, views * p) / views
+        xz = jnp.einsum("bp,bpd->bd", pooled, points)
         if mode_radius is not None:
-            xz = attention_mode(att, table, xz, mode_radius)
-        return view_to_body(xz, pose) / GOAL_SCALE_M, att
+            xz = attention_mode(pooled, points, xz, mode_radius)
+        return xz / GOAL_SCALE_M, att.reshape(b, views, p)
 
 
 def goal_features(goal):
@@ -432,7 +454,8 @@ class MotionPlanner(nn.Module):
     # -- conditioning
 
     def predict_goal(self, text, text_mask, image, mode_radius: float | None = None):
-        """The goal head of a ``goal_head="view"`` planner: (goal [B, 2] body-frame metres, attention [B, P]).
+        """The goal head of a ``goal_head="view"`` planner: (goal [B, 2] body-frame metres, attention [B, P]);
+        ``image`` [B, K, P, D]: K views of each start pose pooled (:class:`GoalGrounding`; attention [B, K, P]).
         ``mode_radius`` (m): the point is the attention's mode nearest its mean (:func:`attention_mode`), not the
         mean that training fits (the 60-room CPU recipe's unseen rooms from random headings, radius 1 m: within
         0.5 m of the target's centre 0.80 / 0.82 of the val / test annotations against 0.73 / 0.74)."""
