@@ -67,7 +67,7 @@ GOAL_READOUTS = ("mode", "mean")
 GOAL_MODE_RADIUS_M = 1.0
 # ego views the view goal head reads at each segment's start, turned by 360 / GOAL_VIEWS degrees at a time and
 # pooled (models/planner.py: GoalGrounding); the planner's decoder sees the first, the body-aligned one. Chosen on
-# the val rooms of the 60-room CPU recipe's two seeds from random headings (goal_readouts.py --views): the mode
+# the val rooms of the 60-room CPU recipe's two seeds from random headings (goal_views.py): the mode
 # within 0.5 m of the target for 0.67 / 0.69 / 0.73 / 0.79 (seed 1) and 0.86 / 0.90 / 0.91 / 0.97 (seed 0) of
 # the annotations that must move with 1 / 2 / 4 / 8 views.
 GOAL_VIEWS = 8

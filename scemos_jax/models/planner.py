@@ -352,7 +352,7 @@ class GoalGrounding(nn.Module):
     360 / K degrees at a time shows every object from K sides and at K places in the image, and the pooled mode
     is where most of them agree (the 60-room CPU recipe's val rooms from random headings, 8 views: the target's
     centre within 0.5 m of the mode for 0.79 / 0.97 of the annotations that must move on the two seeds' worlds,
-    against 0.67 / 0.86 from the one view; experiments/generation/goal_readouts.py --views)."""
+    against 0.67 / 0.86 from the one view; experiments/generation/goal_views.py)."""
 
     cfg: PlannerConfig
     width: int = 128
@@ -365,10 +365,10 @@ class GoalGrounding(nn.Module):
         if text.ndim == 3:
             w = text_mask.astype(jnp.float32)[..., None]
             text = jnp.sum(text * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
-        views = image.shape[1] if image.ndim == 4 else None
-        if views is not None:  # every view a row of its own
-            text = jnp.repeat(text, views, axis=0)
-            image = image.reshape(-1, *image.shape[2:])
+        one = image.ndim == 3  # one view a row
+        views = 1 if one else image.shape[1]
+        text = jnp.repeat(text, views, axis=0)  # every view a row of its own
+        image = image.reshape(-1, *image.shape[-2:])
         image = (image[:, c.image_patches :] if c.goal_patches else image).astype(jnp.float32)  # the head's grid
         feats, pose = image[..., :-POSE_CHANNELS], image[:, 0, -POSE_CHANNELS:]
         q = nn.Dense(self.key_dim, name="q2")(nn.gelu(nn.Dense(self.width, name="q1")(LayerNorm(name="q_ln")(text))))
@@ -376,18 +376,13 @@ class GoalGrounding(nn.Module):
         att = jax.nn.softmax(jnp.einsum("bd,bpd->bp", q, k) / np.sqrt(self.key_dim), axis=-1)
         grid = math.isqrt(c.goal_grid_patches)
         table = self.param("patch_xz", lambda _: jnp.asarray(ego_patch_floor_xz(grid)))
-        if views is None:
-            xz = att @ table
-            if mode_radius is not None:
-                xz = attention_mode(att, table, xz, mode_radius)
-            return view_to_body(xz, pose) / GOAL_SCALE_M, att
         b, p = att.shape[0] // views, att.shape[1]
         points = view_to_body(table[None], pose[:, None]).reshape(b, views * p, 2)  # every patch, body frame
         pooled = att.reshape(b, views * p) / views
         xz = jnp.einsum("bp,bpd->bd", pooled, points)
-        if mode_radius is not None:
+        if mode_radius is not None:  # (distances are the same in the view's frame and the body's)
             xz = attention_mode(pooled, points, xz, mode_radius)
-        return xz / GOAL_SCALE_M, att.reshape(b, views, p)
+        return xz / GOAL_SCALE_M, (att if one else att.reshape(b, views, p))
 
 
 def goal_features(goal):
