@@ -373,8 +373,10 @@ SIZES = {
     "demo": DemoConfig(**_LEVERS, planner_steps=400, grounding_rooms=60, candidates=4, max_candidates=16,
                        image_encoder="dinov2-imgfocus+g16", temperature=1.6, goal_views=4),
     "demo-plain": DemoConfig(),
-    # from true / random headings: goal accuracy 0.721 / 0.577 and scene violations 0.015 / 0.016 of the frames (53.1
-    # min as one command, demo-cpu-rooms60-distinct.json); before texts named one object (distinct_texts=False),
+    # from true / random headings: goal accuracy 0.748 / 0.631 and scene violations 0.003 / 0.005 of the frames with
+    # 8 goal views (seed 1: 0.672 / 0.623 and 0.003 / 0.010), 0.730 / 0.604 and 0.004 / 0.007 with one view, and
+    # 0.721 / 0.577, 0.015 / 0.016 before plans were scored from the goal's footprint and only a named box was exempt
+    # (53.1 min as one command, demo-cpu-rooms60-distinct.json); before texts named one object (distinct_texts=False),
     # 0.613 / 0.568 and 0.013 / 0.016 with the goal head on the 16 x 16 grid (dinov2-imgfocus+g16) read at its
     # mode and candidates at temperature 1.6 (0.613 / 0.423 and 0.010 / 0.011 with its mean at temperature 1), against
     # 0.468 / 0.351 and 0.011 / 0.004 on the 7 x 7 patches, and 0.234 / 0.135 before the goal-head step and goal
