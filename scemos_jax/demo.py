@@ -363,8 +363,9 @@ _LEVERS = dict(view="ego", goal_weight=1.0, goal_head="view", goal_input=True, g
 _RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0)
 _GROUND = dict(_RECIPE, goal_head="view", goal_input=True, grounding_rooms=240)
 SIZES = {
-    # with texts that name one object and plans scored from the goal's footprint: goal accuracy 0.211 / 0.105 and
-    # scene violations 0.005 / 0.006 from true / random headings (11.5 min, demo-demo-distinct.json); before them,
+    # with 4 goal views: goal accuracy 0.211 / 0.105 and scene violations 0.000 / 0.002 from true / random headings
+    # (12.6 min, demo-demo-distinct.json); with one, texts that name one object and plans scored from the goal's
+    # footprint: 0.211 / 0.105 and 0.005 / 0.006 (11.5 min, demo-demo-distinct-v1.json); before them,
     # from true / random headings: goal accuracy 0.211 / 0.053 and scene violations 0.0001 / 0.0002 of the frames
     # with the goal head on the 16 x 16 patches (12.0 min), 0.211 / 0.105 and 0.001 / 0.003 read at its mode with
     # candidates at temperature 1.6, against 0.105 / 0.105 and 0.001 / 0.001 on the 7 x 7 ones and 0.000 / 0.105 and
