@@ -449,17 +449,11 @@ class Generator:
         )  # fmt: skip
         return np.asarray(plan.tokens)
 
-    @property
-    def has_view_goal(self) -> bool:
-        """Whether the planner has a view goal head (``goal_input`` needs one)."""
-        cfg = self.plan_stage.cfg
-        return cfg.goal_head == "view" and cfg.goal_weight > 0
-
     def predicted_goal(self, text_features, image, readout: str = "mode") -> np.ndarray | None:
         """[2] body-frame (x, z) metres where the goal head puts the target (None without a view goal head);
         ``image`` [1, P, D] one view, or [1, K, P, D] K views of the start pose, pooled; ``readout``: one of
         GOAL_READOUTS."""
-        if not self.has_view_goal:
+        if not self.plan_stage.cfg.view_goal:
             return None
         if readout not in GOAL_READOUTS:
             raise GenerationError(f"goal_readout must be one of {GOAL_READOUTS}, got {readout!r}")
@@ -562,7 +556,7 @@ class Generator:
             raise GenerationError(f"goal_readout must be one of {GOAL_READOUTS}, got {goal_readout!r}")
         if not isinstance(goal_views, (int, np.integer)) or goal_views < 1:
             raise GenerationError(f"goal_views must be an integer >= 1, got {goal_views!r}")
-        n_views = goal_views if self.has_view_goal and self.render_opts.get("view") == "ego" else 1
+        n_views = goal_views if self.plan_stage.cfg.view_goal and self.render_opts.get("view") == "ego" else 1
         if refine not in (False, True, "all", "horizontal"):
             raise GenerationError(f"refine must be True, False, 'all' or 'horizontal', got {refine!r}")
         sc = scene if isinstance(scene, Scene) else load_scene(scene, self.dataset, self.raster_cell)

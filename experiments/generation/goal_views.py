@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     if counts[0] < 1 or any(counts[-1] % k for k in counts):
         raise SystemExit(f"goal_views.py: --views must be positive and divide the largest, got {a.views!r}")
     gen = Generator.load(a.run)
-    if not gen.has_view_goal or gen.render_opts.get("view") != "ego":
+    if not gen.plan_stage.cfg.view_goal or gen.render_opts.get("view") != "ego":
         raise SystemExit(f"goal_views.py: {a.run} has no view goal head on ego views")
     ds = gen.dataset
     todo = [s for s in ge.sample_annotations(ds, a.split, None, a.seed, a.heading, 240) if s.target is not None]

@@ -117,6 +117,17 @@ def _goal_rule(settings: dict) -> str:
     return f"{settings.get('goal_distance', 'point')}, {settings.get('goal_boxes', 'any')}"
 
 
+def _head_table(records: list, count_head: str, columns: list, count, cells) -> list[str]:
+    """Markdown lines of a goal-head read-out table (goal_readouts.py, goal_views.py): a row per record, its run,
+    split, start headings, ``count(record)`` and ``cells(record)`` under ``columns``; a blank line before and after."""
+    lines = ["", f"| run | split | starts | {count_head} | " + " | ".join(columns) + " |",
+             "|---|---|---|---|" + "---|" * len(columns)]  # fmt: skip
+    for r in records:
+        lines.append(f"| {Path(r['run']).parent.name} | {r['split']} | {r['heading']} | {count(r)} | "
+                     + " | ".join(cells(r)) + " |")  # fmt: skip
+    return lines + [""]
+
+
 def _load(path: Path):
     return json.loads(path.read_text()) if path.exists() else None
 
@@ -246,33 +257,20 @@ def tables(results: Path) -> str:
                    "fraction of the annotations with a target whose read-out lies within 0.5 m of the target's "
                    "centre, all / those that must move, and the mean error; the planner's own read-out is the "
                    "mean):")  # fmt: skip
-        out.append("")
-        names = list(readouts[0]["readouts"])
-        out.append("| run | split | starts | annotations (must move) | " + " | ".join(names) + " |")
-        out.append("|---|---|---|---|" + "---|" * len(names))
-        for r in readouts:
-            cells = [f"{v['within_0.5m']:.3f} / {v['within_0.5m_moving']:.3f} ({v['mean_m']:.2f} m)"
-                     for v in r["readouts"].values()]  # fmt: skip
-            out.append(f"| {Path(r['run']).parent.name} | {r['split']} | {r['heading']} | {r['annotations']} "
-                       f"({r['moving']}) | " + " | ".join(cells) + " |")  # fmt: skip
-        out.append("")
+        out += _head_table(readouts, "annotations (must move)", list(readouts[0]["readouts"]),
+                           lambda r: f"{r['annotations']} ({r['moving']})",
+                           lambda r: [f"{v['within_0.5m']:.3f} / {v['within_0.5m_moving']:.3f} ({v['mean_m']:.2f} m)"
+                                      for v in r["readouts"].values()])  # fmt: skip
     views = [_load(p) for p in sorted(results.glob("goal-views-*.json"))]
     if views:
         out.append("**Reading the goal head from turned views** (`goal_views.py`: at the start of each annotation "
                    "that must move, the goal head reads K ego views turned by 360 / K degrees at a time and pools "
                    "them, as `scemos generate --goal-views K` does; the fraction whose pooled mode / mean lies within "
                    "0.5 m of the target's centre, and the mode's mean error):")  # fmt: skip
-        out.append("")
-        counts = list(views[0]["views"])
-        heads = [f"{k} view" + "s" * (k != "1") for k in counts]
-        out.append("| run | split | starts | must move | " + " | ".join(heads) + " |")
-        out.append("|---|---|---|---|" + "---|" * len(counts))
-        for r in views:
-            cells = [f"{v['mode']['within_0.5m']:.3f} / {v['mean']['within_0.5m']:.3f} ({v['mode']['mean_m']:.2f} m)"
-                     for v in r["views"].values()]  # fmt: skip
-            out.append(f"| {Path(r['run']).parent.name} | {r['split']} | {r['heading']} | {r['moving']} | "
-                       + " | ".join(cells) + " |")  # fmt: skip
-        out.append("")
+        out += _head_table(views, "must move", [f"{k} view" + "s" * (k != "1") for k in views[0]["views"]],
+                           lambda r: r["moving"],
+                           lambda r: [f"{v['mode']['within_0.5m']:.3f} / {v['mean']['within_0.5m']:.3f} "
+                                      f"({v['mode']['mean_m']:.2f} m)" for v in r["views"].values()])  # fmt: skip
     goal_sweep = sorted((_load(p) for p in results.glob("goal-sweep-*.json")),
                         key=lambda r: (r["run"], r["split"] != "val", bool(r.get("all_annotations")), r["oracle_goal"],
                                        tuple(str(v) for k, v in r["settings"].items()

@@ -143,7 +143,7 @@ class PlannerConfig:
                     f"{n} patches (image_patches={self.image_patches}, goal_patches={self.goal_patches}), "
                     f"image_dim={self.image_dim}"
                 )
-        if self.goal_input and (self.goal_head != "view" or self.goal_weight <= 0):
+        if self.goal_input and not self.view_goal:
             raise ValueError("PlannerConfig.goal_input needs goal_head='view' and goal_weight > 0 (the goal it feeds "
                              "is the view head's, trained by the goal loss)")  # fmt: skip
         if self.goal_every_token and not self.goal_input:
@@ -156,6 +156,11 @@ class PlannerConfig:
                      "image_dim", "image_patches", "max_text_tokens"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def view_goal(self) -> bool:
+        """Whether the planner has the view goal head (``goal_head="view"`` with a goal loss)."""
+        return self.goal_head == "view" and self.goal_weight > 0
 
     @property
     def goal_grid_patches(self) -> int:
@@ -435,7 +440,7 @@ class MotionPlanner(nn.Module):
         self.head = nn.Dense(c.vocab_size, dtype=dt, name="head")
         if c.goal_weight > 0 and c.goal_head == "token":
             self.goal_head = nn.Dense(2, name="goal_head")
-        if c.goal_head == "view" and c.goal_weight > 0:
+        if c.view_goal:
             self.grounding = GoalGrounding(c, name="grounding")
         if c.goal_input:
             self.goal_proj = nn.Dense(c.width, name="goal_proj")
@@ -544,7 +549,7 @@ class MotionPlanner(nn.Module):
             raise ValueError(f"MotionPlanner: {t} input tokens, more than max_tokens + 1 = {c.num_positions}")
         if cond_key is not None and drop_text is None and drop_image is None:
             drop_text, drop_image = sample_drop_masks(c, cond_key, b)
-        pred = self.grounding(text, text_mask, image)[0] if c.goal_head == "view" and c.goal_weight > 0 else None
+        pred = self.grounding(text, text_mask, image)[0] if c.view_goal else None
         fed = pred
         if c.goal_input and goal is not None:
             fed = jnp.where(jnp.asarray(goal_mask, bool)[:, None], jnp.asarray(goal, jnp.float32) / GOAL_SCALE_M, pred)

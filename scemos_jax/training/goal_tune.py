@@ -149,7 +149,7 @@ def tune_goal_head(workdir: str | Path, grounding_paths=None, cfg: GoalTuneConfi
     cfg = GoalTuneConfig() if cfg is None else cfg
     workdir = Path(workdir)
     stage, state, config = load_planner(workdir)
-    if stage.cfg.goal_head != "view" or stage.cfg.goal_weight <= 0:
+    if not stage.cfg.view_goal:
         raise ConfigError(f"{workdir}: the planner has no view goal head (model.goal_head={stage.cfg.goal_head!r}, "
                           f"goal_weight={stage.cfg.goal_weight}); nothing to tune")  # fmt: skip
     ckpt = Checkpointer(workdir / CHECKPOINT_DIR, max_to_keep=int(config.train.keep_checkpoints))
