@@ -14,9 +14,12 @@ bandwidth bounds a step from below whatever the kernels. The prompt has ``--prom
 "walk to the chair and sit down" in MiniLM's tokens) of the 64; planning is timed as it runs now (the text slots
 after the prompt's dropped before the prefill) and as it ran before (every slot kept, ``trim_text=False``), and
 for 8 candidate plans of one prompt (``--candidates``: the generation loop's best-of-8) with the conditioning and
-prefill shared (``repeat=8``) against the prompt repeated 8 times on input (before). Each figure is the best of
-``--repeats`` timings after a warm-up call; every configuration runs in the same process, and the ratios are to
-the first dtype's.
+prefill shared (``repeat=8``) against the prompt repeated 8 times on input (before). Planning keeps the
+unconditional branch's prefix between calls (``generate(uncond_cache=)``, as the generation loop does) and is timed
+without it too. ``--few-rows 1`` times it with a decoding step's 2-row products as one matrix product each (how
+it ran before ``scemos_jax.models.layers.few_row_dot_general``); run it in turns with the default to compare.
+Each figure is the best of ``--repeats`` timings after a warm-up call; every configuration runs in the same
+process, and the ratios are to the first dtype's.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, for experiments/
 
 from experiments.planner.default import get_config
+from scemos_jax.models import layers
 from scemos_jax.models.planner import generate
 from scemos_jax.training.optim import OptimConfig
 from scemos_jax.training.planner_run import planner_config
@@ -90,19 +94,24 @@ def bench(size: str, dtype: str, steps: int, repeats: int, prompt_tokens: int = 
     one["text_mask"] = np.arange(cfg.max_text_tokens)[None] < prompt_tokens
     params = holder[0].params
 
-    def plan(n=20, trim=True, rows=1, shared=True):
+    null = {}  # the unconditional prefix, kept between calls as the generation loop keeps it
+
+    def plan(n=20, trim=True, rows=1, shared=True, cached=True):
         rep = (lambda a: a) if shared else (lambda a: np.repeat(a, rows, axis=0))
         return generate(stage.model, params, rep(one["text_tokens"]), rep(one["image"]), key,
                         text_mask=rep(one["text_mask"]), num_tokens=n, guidance_scale=2.0, trim_text=trim,
-                        repeat=rows if shared else 1, greedy=rows == 1).tokens  # fmt: skip
+                        repeat=rows if shared else 1, greedy=rows == 1,
+                        uncond_cache=null if cached else None).tokens  # fmt: skip
 
     t = time.perf_counter()
     jax.block_until_ready(plan())
     plan_compile_s = time.perf_counter() - t
     variants = {  # timed in turns, so that a change of load on the shared cores reaches all of them alike
         "plan": plan, "first": lambda: plan(1),  # 1 token: conditioning + prefill
-        "whole": lambda: plan(trim=False), "whole_first": lambda: plan(1, False),
-        "many": lambda: plan(rows=candidates), "many_before": lambda: plan(trim=False, rows=candidates, shared=False),
+        "uncached": lambda: plan(cached=False), "uncached_first": lambda: plan(1, cached=False),
+        "whole": lambda: plan(trim=False, cached=False), "whole_first": lambda: plan(1, False, cached=False),
+        "many": lambda: plan(rows=candidates),
+        "many_before": lambda: plan(trim=False, rows=candidates, shared=False, cached=False),
     }  # fmt: skip
     best = _best_in_turns(variants, max(repeats, 5))
     plan_s, first_s, whole_s, whole_first_s = best["plan"], best["first"], best["whole"], best["whole_first"]
@@ -116,6 +125,7 @@ def bench(size: str, dtype: str, steps: int, repeats: int, prompt_tokens: int = 
         "step_s": step_s, "plan_s": plan_s, "plan_compile_s": plan_compile_s,
         "token_s": (plan_s - first_s) / 19, "prefill_s": first_s, "step_bytes": step_bytes,
         "plan_before_s": whole_s, "prefill_before_s": whole_first_s, "candidates": candidates,
+        "plan_uncached_s": best["uncached"], "prefill_uncached_s": best["uncached_first"],
         "candidates_s": many_s, "candidates_before_s": many_before_s,
     }  # fmt: skip
 
@@ -135,10 +145,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--prompt-tokens", type=int, default=9, help="valid text slots of the planned prompt")
     ap.add_argument("--candidates", type=int, default=8, help="sampled plans of one prompt")
+    ap.add_argument("--few-rows", type=int, default=layers.FEW_ROWS,
+                    help="products of at most this many rows run row by row (1: never; the baseline)")
     args = ap.parse_args()
+    layers.FEW_ROWS = args.few_rows  # before anything is traced
     dev = jax.devices()[0]
     print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s), jax {jax.__version__}; "
-          f"load average {os.getloadavg()[0]:.2f}")  # fmt: skip
+          f"load average {os.getloadavg()[0]:.2f}; products of <= {layers.FEW_ROWS} rows row by row")  # fmt: skip
     bw = read_bandwidth()
     print(f"memory read bandwidth (jitted sum over 512 MiB): {bw / 1e9:.1f} GB/s")
     for size in args.sizes.split(","):
@@ -158,7 +171,10 @@ def main() -> None:
                   f"{r['token_s'] * 1e3:.2f} ms; a token step reads {r['step_bytes'] / 1e6:.1f} MB of weights: "
                   f"{r['step_bytes'] / bw * 1e3:.2f} ms at the read bandwidth, so 20 tokens cannot take less "
                   f"than {20 * r['step_bytes'] / bw * 1e3:.0f} ms here", flush=True)  # fmt: skip
-            print(f"{'':>6} before (every text slot): plan {r['plan_before_s'] * 1e3:.1f} ms, prefill "
+            print(f"{'':>6} without the kept unconditional prefix: plan {r['plan_uncached_s'] * 1e3:.1f} ms, prefill "
+                  f"{r['prefill_uncached_s'] * 1e3:.1f} ms; now {r['plan_uncached_s'] / r['plan_s']:.2f} x, prefill "
+                  f"{r['prefill_uncached_s'] / r['prefill_s']:.2f} x faster", flush=True)  # fmt: skip
+            print(f"{'':>6} before (every text slot, no kept prefix): plan {r['plan_before_s'] * 1e3:.1f} ms, prefill "
                   f"{r['prefill_before_s'] * 1e3:.1f} ms; now {r['plan_before_s'] / r['plan_s']:.2f} x, prefill "
                   f"{r['prefill_before_s'] / r['prefill_s']:.2f} x faster | {r['candidates']} sampled plans of one "
                   f"prompt: {r['candidates_s'] * 1e3:.1f} ms sharing the prefix, {r['candidates_before_s'] * 1e3:.1f}"

@@ -387,6 +387,7 @@ class Generator:
         self.image_encoder, self.text_encoder = self._encoders(image_encoder, text_encoder)
         self._decode = make_causal_decoder(self.tok_stage)
         self._refine = jax.jit(self.ref_stage.refine, static_argnums=2)
+        self._uncond = {}  # guidance's unconditional prefix per input shape (planner.generate(uncond_cache=))
 
     @classmethod
     def load(cls, run: str | Path, *, image_encoder=None, text_encoder=None) -> Generator:
@@ -445,7 +446,7 @@ class Generator:
             self.plan_stage.model, self.plan_state.params, text, jnp.asarray(image, jnp.float32), key,
             text_mask=mask, num_tokens=cfg.max_tokens, guidance_scale=guidance, temperature=temperature,
             top_k=top_k, greedy=greedy, allow_end=False, prefix_tokens=prefix, goal=goal, repeat=rows,
-            greedy_first=greedy_first,
+            greedy_first=greedy_first, uncond_cache=None if guidance is None else self._uncond,
         )  # fmt: skip
         return np.asarray(plan.tokens)
 

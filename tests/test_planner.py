@@ -177,6 +177,53 @@ def test_repeat_shares_the_conditioning_and_equals_repeated_inputs(greedy):
         generate(m, params, text, image, jax.random.PRNGKey(1), text_mask=mask, repeat=0)
 
 
+@pytest.mark.parametrize("kind", ["prefix", "concat", "goal_input"])
+def test_uncond_cache_keeps_the_null_prefix_and_gives_the_same_plan(kind):
+    """uncond_cache: guidance's unconditional rows take their prefix from the cache (computed once per input
+    shape, reused for other prompts and views of that shape), and the plans equal those without it: greedy and
+    sampled, with repeat, with the goal head's goal or a told one."""
+    extra = {"prefix": {}, "concat": dict(conditioning="concat"),
+             "goal_input": dict(goal_weight=1.0, goal_head="view", goal_input=True, image_patches=9)}[kind]
+    cfg = tiny(**extra)
+    m, params = init(cfg)
+    cache = {}
+    for seed, kw in ((1, dict(greedy=True)), (2, dict(greedy=False, temperature=3.0, repeat=3)),
+                     (3, dict(greedy=True, goal=np.asarray([[1.0, 2.0], [0.0, -1.5]], np.float32))
+                      if cfg.goal_input else dict(greedy=True))):  # fmt: skip
+        text, mask, image = inputs(cfg, seed=seed, b=2)
+        kw = dict(text_mask=mask, num_tokens=cfg.max_tokens, guidance_scale=2.5, allow_end=False,
+                  return_logits=True, **kw)  # fmt: skip
+        cached = generate(m, params, text, image, jax.random.PRNGKey(seed), uncond_cache=cache, **kw)
+        plain = generate(m, params, text, image, jax.random.PRNGKey(seed), **kw)
+        np.testing.assert_array_equal(np.asarray(cached.tokens), np.asarray(plain.tokens))
+        np.testing.assert_allclose(np.asarray(cached.logits), np.asarray(plain.logits), atol=1e-5, rtol=1e-5)
+        assert len(cache) == 1  # every prompt here has the same shapes (8 text slots after trimming)
+    # a prompt of more slots has other shapes: a second entry, and the plan still equals the uncached one
+    text = jax.random.normal(jax.random.PRNGKey(4), (1, 12, cfg.text_dim))
+    long = tiny(max_text_tokens=12, **extra)
+    m2, params2 = init(long)
+    mask = jnp.arange(12)[None] < 10
+    image = inputs(long, seed=4, b=1)[2]
+    kw = dict(text_mask=mask, num_tokens=4, guidance_scale=2.0, return_logits=True)
+    other = {}
+    cached = generate(m2, params2, text, image, jax.random.PRNGKey(0), uncond_cache=other, **kw)
+    plain = generate(m2, params2, text, image, jax.random.PRNGKey(0), **kw)
+    np.testing.assert_allclose(np.asarray(cached.logits), np.asarray(plain.logits), atol=1e-5, rtol=1e-5)
+    assert [k[0] for k in other] == [(12, cfg.text_dim)]
+    # the cached null prefix is what decides the unconditional rows: a wrong one changes the plan
+    key = next(iter(cache))
+    cache[key] = jax.tree.map(lambda a: -a if a.dtype == jnp.float32 else a, cache[key])
+    text, mask, image = inputs(cfg, seed=1, b=2)
+    kw = dict(text_mask=mask, num_tokens=cfg.max_tokens, guidance_scale=2.5, return_logits=True)
+    spoilt = generate(m, params, text, image, jax.random.PRNGKey(1), uncond_cache=cache, **kw)
+    plain = generate(m, params, text, image, jax.random.PRNGKey(1), **kw)
+    assert not np.allclose(np.asarray(spoilt.logits), np.asarray(plain.logits), atol=1e-3)
+    for bad in (dict(guidance_scale=None), dict(uncond="text")):
+        with pytest.raises(ValueError, match="uncond_cache"):
+            generate(m, params, text, image, jax.random.PRNGKey(1), text_mask=mask, uncond_cache={},
+                     **{"guidance_scale": 2.0, **bad})  # fmt: skip
+
+
 def test_greedy_first_is_the_greedy_plan_and_the_sampled_ones_in_one_call():
     """greedy_first: row 0 of each input's group is the greedy plan, the others are the plans that a sampling
     call with repeat - 1 and the same key draws (what generation's first round of candidates needs)."""

@@ -13,6 +13,7 @@ causal convolution, in call order; :func:`conv_state_shape` gives each one's sha
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import flax.linen as nn
@@ -144,3 +145,36 @@ class CausalUpsample1D(nn.Module):
 def conv_state_shape(batch: int, channels: int, kernel_size: int = 3, dilation: int = 1) -> tuple[int, int, int]:
     """Shape of a causal convolution's streaming state: its last ``(k - 1) * dilation`` input frames."""
     return (batch, (kernel_size - 1) * dilation, channels)
+
+
+FEW_ROWS = 4  # products of at most this many rows run one row at a time on CPU (few_row_dot_general)
+
+
+def few_row_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """``lax.dot_general`` for layers whose input may have only a few rows (``nn.Dense(dot_general=...)``), as a
+    KV-cached decoding step's has: on CPU, a product of 2 to ``FEW_ROWS`` rows runs as that many one-row products.
+
+    XLA's CPU backend gives a product of a few rows the general matrix kernel, which runs the paper-size
+    planner's 2-row token step (guidance: cond and uncond) at 7.2 ms; row by row, each row's product streams the
+    weights once and the next row finds them in the cache, 6.2 ms (benchmarks/bench_planner.py --few-rows 1
+    against the default). The products alone, row by row against the general kernel: 5.3 / 6.1 ms at 2 rows,
+    8.0 / 10.4 ms at 4, but 14.2 / 11.5 ms at 8 (sampled candidates), hence the bound. Any other case (batch
+    dimensions, a contraction that is not over the trailing axes, another backend, one row or more than
+    ``FEW_ROWS``) is ``lax.dot_general`` itself. Row by row, a row's result does not depend on which other rows
+    share the call.
+    """
+    (lhs_contract, rhs_contract), (lhs_batch, rhs_batch) = dimension_numbers
+    n_free = lhs.ndim - len(lhs_contract)
+    rows = math.prod(lhs.shape[:n_free])
+    plain = (
+        lhs_batch or rhs_batch or tuple(lhs_contract) != tuple(range(n_free, lhs.ndim))
+        or not 2 <= rows <= FEW_ROWS or jax.default_backend() != "cpu"
+    )  # fmt: skip
+    if plain:
+        return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision, preferred_element_type)
+    flat = lhs.reshape(rows, 1, *lhs.shape[n_free:])
+    numbers = ((tuple(range(1, lhs.ndim - n_free + 1)), tuple(rhs_contract)), ((), ()))
+    out = jnp.concatenate(
+        [jax.lax.dot_general(flat[i], rhs, numbers, precision, preferred_element_type) for i in range(rows)]
+    )  # [rows, *rhs free]
+    return out.reshape(*lhs.shape[:n_free], *out.shape[1:])

@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scemos_jax.models.layers import LayerNorm
+from scemos_jax.models.layers import LayerNorm, few_row_dot_general
 
 CONDITIONINGS = ("prefix", "concat")
 TEXT_INPUTS = ("tokens", "pooled")
@@ -260,8 +260,9 @@ class SelfAttention(nn.Module):
 
     def setup(self):
         head = self.width // self.num_heads
-        self.qkv = nn.DenseGeneral((3, self.num_heads, head), dtype=self.dtype, name="qkv")
-        self.out = nn.DenseGeneral(self.width, axis=(-2, -1), dtype=self.dtype, name="out")
+        dot = few_row_dot_general  # a decoding step's few rows, one at a time on CPU
+        self.qkv = nn.DenseGeneral((3, self.num_heads, head), dtype=self.dtype, dot_general=dot, name="qkv")
+        self.out = nn.DenseGeneral(self.width, axis=(-2, -1), dtype=self.dtype, dot_general=dot, name="out")
         self.drop = nn.Dropout(self.dropout)
 
     def __call__(self, x, mask, deterministic: bool, cache=None):
@@ -293,8 +294,9 @@ class Block(nn.Module):
         self.ln1 = LayerNorm(dtype=self.dtype, name="ln1")
         self.attn = SelfAttention(self.num_heads, self.width, self.dropout, self.dtype, name="attn")
         self.ln2 = LayerNorm(dtype=self.dtype, name="ln2")
-        self.fc1 = nn.Dense(self.width * self.mlp_ratio, dtype=self.dtype, name="fc1")
-        self.fc2 = nn.Dense(self.width, dtype=self.dtype, name="fc2")
+        dot = few_row_dot_general
+        self.fc1 = nn.Dense(self.width * self.mlp_ratio, dtype=self.dtype, dot_general=dot, name="fc1")
+        self.fc2 = nn.Dense(self.width, dtype=self.dtype, dot_general=dot, name="fc2")
         self.drop = nn.Dropout(self.dropout)
 
     def __call__(self, x, mask, deterministic: bool, cache=None):
@@ -437,7 +439,7 @@ class MotionPlanner(nn.Module):
             Block(c.num_heads, c.width, c.mlp_ratio, c.dropout, dt, name=f"block{i}") for i in range(c.num_layers)
         ]
         self.ln_f = LayerNorm(dtype=dt, name="ln_f")
-        self.head = nn.Dense(c.vocab_size, dtype=dt, name="head")
+        self.head = nn.Dense(c.vocab_size, dtype=dt, dot_general=few_row_dot_general, name="head")
         if c.goal_weight > 0 and c.goal_head == "token":
             self.goal_head = nn.Dense(2, name="goal_head")
         if c.view_goal:
@@ -667,7 +669,7 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
              guidance_scale: float | None = None, temperature: float = 1.0, top_k: int | None = None,
              greedy: bool = True, allow_end: bool = True, uncond: str = "all",
              return_logits: bool = False, prefix_tokens=None, goal=None, repeat: int = 1,
-             greedy_first: bool = False, trim_text: bool = True) -> Plan:  # fmt: skip
+             greedy_first: bool = False, trim_text: bool = True, uncond_cache: dict | None = None) -> Plan:  # fmt: skip
     """Samples motion tokens autoregressively with a KV cache (one compiled program per shape).
 
     Args:
@@ -698,6 +700,12 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
         keeping a power of two of them (at least 8, so that few shapes compile). Exact: a masked slot is never
         attended, so the plan is the same as with every slot (equal tokens, logits to float32 rounding), and
         the prefill runs on fewer slots. False keeps them all (a baseline; inside ``jax.jit`` nothing is trimmed).
+      uncond_cache: (guidance with ``uncond="all"``) a dict that keeps the unconditional branch's conditioning and
+        prefix keys/values between calls. That branch drops the text, the view and the goal, so its prefix
+        depends on the parameters and the input shapes only: a call finds it here under its shapes (or computes
+        and stores it) and prefills only the conditional rows, half of the prefill. The plans are the same as
+        without it (equal tokens, logits to float32 rounding). One dict per parameter set: it is not keyed by
+        the parameters.
     """
     cfg = model.cfg
     num_tokens = cfg.max_tokens if num_tokens is None else int(num_tokens)
@@ -733,11 +741,30 @@ def generate(model: MotionPlanner, params, text, image, key, *, text_mask=None, 
         if not cfg.goal_input:
             raise ValueError("generate: goal is an input of goal_input planners only")
         goal = jnp.asarray(goal, jnp.float32).reshape(image.shape[0], 2) / GOAL_SCALE_M
+    null = None
+    if uncond_cache is not None:
+        if not guided or uncond != "all":
+            raise ValueError("generate: uncond_cache keeps the prefix of guidance with uncond='all' only")
+        shapes = (text.shape[1:], text_mask.shape[1:], image.shape[1:])
+        if shapes not in uncond_cache:
+            uncond_cache[shapes] = _null_prefix(model, variables, text[:1], text_mask[:1], image[:1])
+        null = uncond_cache[shapes]
     return _planner_decode(
         model, variables, text, text_mask, image, key, scale, jnp.asarray(temperature, jnp.float32), forced,
-        n_forced, goal, num_tokens=num_tokens, guided=guided, uncond=uncond, top_k=top_k, greedy=greedy,
+        n_forced, goal, null, num_tokens=num_tokens, guided=guided, uncond=uncond, top_k=top_k, greedy=greedy,
         allow_end=allow_end, return_logits=return_logits, repeat=int(repeat), greedy_first=bool(greedy_first),
     )  # fmt: skip
+
+
+@partial(jax.jit, static_argnames="model")
+def _null_prefix(model, variables, text, text_mask, image):
+    """The unconditional branch of guidance (text, view and goal dropped) for inputs of these shapes (their
+    values are not used): (its :class:`Conditioning`, one row, and the prefix keys/values)."""
+    cfg = model.cfg
+    on = jnp.ones((1,), bool)
+    tm = text_mask if cfg.text_input == "tokens" else None
+    cond = model.apply(variables, text, tm, image, on, on, None, method=MotionPlanner.condition)
+    return cond, model.apply(variables, cond, method=MotionPlanner.prefill)
 
 
 def text_slots(text_mask: np.ndarray, least: int = 8) -> int:
@@ -754,28 +781,31 @@ def text_slots(text_mask: np.ndarray, least: int = 8) -> int:
     static_argnames=("model", "num_tokens", "guided", "uncond", "top_k", "greedy", "allow_end", "return_logits",
                      "repeat", "greedy_first"),
 )  # fmt: skip
-def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, forced, n_forced, goal, *,
-                    num_tokens, guided, uncond, top_k, greedy, allow_end, return_logits, repeat,
+def _planner_decode(model, variables, text, text_mask, image, key, scale, temperature, forced, n_forced, goal, null,
+                    *, num_tokens, guided, uncond, top_k, greedy, allow_end, return_logits, repeat,
                     greedy_first):  # fmt: skip
     cfg = model.cfg
     b = image.shape[0]
-    if guided:  # rows [0, B): conditional, [B, 2B): unconditional
+    drop_text = drop_image = None
+    if null is None and guided:  # rows [0, B): conditional, [B, 2B): unconditional
         stack = lambda a: jnp.concatenate([a, a], axis=0)  # noqa: E731
         text, text_mask, image = stack(text), stack(text_mask), stack(image)
         goal = None if goal is None else stack(goal)
         off, on = jnp.zeros((b,), bool), jnp.ones((b,), bool)
         drop_text = jnp.concatenate([off, on if uncond in ("all", "text") else off])
         drop_image = jnp.concatenate([off, on if uncond in ("all", "image") else off])
-    else:
-        drop_text = drop_image = None
     tm = text_mask if cfg.text_input == "tokens" else None
     cond = model.apply(variables, text, tm, image, drop_text, drop_image, goal, method=MotionPlanner.condition)
     prefix_kv = model.apply(variables, cond, method=MotionPlanner.prefill)
+    if null is not None:  # the unconditional rows' prefix, given (uncond_cache): only the conditional rows prefilled
+        below = lambda a, n: jnp.concatenate([a, jnp.broadcast_to(n, (b, *n.shape[1:]))])  # noqa: E731
+        cond, prefix_kv = jax.tree.map(below, (cond, prefix_kv), null)
     if repeat > 1:  # share the conditioning: [G * B, ...] -> [G * B * repeat, ...], each row `repeat` times
         groups = 2 if guided else 1
 
         def rep(a):
-            return jnp.repeat(a.reshape(groups, b, *a.shape[1:]), repeat, axis=1).reshape(-1, *a.shape[1:])
+            out = jnp.repeat(a.reshape(groups, b, *a.shape[1:]), repeat, axis=1)
+            return out.reshape(a.shape[0] * repeat, *a.shape[1:])  # (not -1: a "concat" prefix has 0 slots)
 
         cond, prefix_kv = jax.tree.map(rep, (cond, prefix_kv))
         forced = jnp.repeat(forced, repeat, axis=0)
