@@ -59,3 +59,29 @@ def test_few_row_products_keep_each_row_independent_of_the_others():
     np.testing.assert_allclose(np.asarray(few_row_dot_general(a, b, batched)), np.asarray(want), rtol=1e-5, atol=1e-5)
     leading = (((0,), (0,)), ((), ()))
     assert len(_dots(lambda a, b: few_row_dot_general(a, b, leading), x, x)) == 1
+
+
+@pytest.mark.parametrize("kernel,dilation", [(1, 1), (3, 1), (3, 2), (5, 1)])
+def test_few_row_convolution_equals_the_convolution(kernel, dilation):
+    """few_row_conv gives lax.conv_general_dilated's values for Conv1D's streaming call (unpadded, stride 1) at
+    any number of output frames, as per-frame products exactly when batch x frames <= FEW_ROWS on CPU, and is
+    the convolution itself for padded or strided calls."""
+    rng = np.random.default_rng(kernel * 10 + dilation)
+    span = (kernel - 1) * dilation
+    for batch, frames in ((1, 1), (1, 2), (2, 2), (1, 4), (1, 5), (3, 4)):
+        x = jnp.asarray(rng.normal(size=(batch, frames + span, 6)).astype(np.float32))
+        kw = dict(features=7, kernel_size=(kernel,), kernel_dilation=(dilation,), padding="VALID")
+        plain, few = nn.Conv(**kw), nn.Conv(**kw, conv_general_dilated=layers.few_row_conv)
+        params = plain.init(jax.random.key(0), x)
+        want, got = plain.apply(params, x), few.apply(params, x)
+        assert got.shape == want.shape == (batch, frames, 7)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+        eqns = [e.primitive.name for e in jax.make_jaxpr(few.apply)(params, x).jaxpr.eqns]
+        as_products = jax.default_backend() == "cpu" and batch * frames <= layers.FEW_ROWS
+        assert ("conv_general_dilated" in eqns) != as_products
+        assert eqns.count("dot_general") == (batch * frames if as_products else 0)  # one per output frame
+    x = jnp.asarray(rng.normal(size=(1, 3, 6)).astype(np.float32))
+    for kw in (dict(padding="SAME"), dict(padding="VALID", strides=(2,))):
+        few = nn.Conv(7, (kernel,), kernel_dilation=(dilation,), conv_general_dilated=layers.few_row_conv, **kw)
+        params = few.init(jax.random.key(0), x)
+        assert "conv_general_dilated" in [e.primitive.name for e in jax.make_jaxpr(few.apply)(params, x).jaxpr.eqns]

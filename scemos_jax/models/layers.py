@@ -63,7 +63,7 @@ class Conv1D(nn.Module):
                 raise ValueError("Conv1D: only a causal convolution streams (state given to a non-causal one)")
             xin = jnp.concatenate([state.astype(self.dtype), x.astype(self.dtype)], axis=-2)
             conv = nn.Conv(self.features, (self.kernel_size,), kernel_dilation=(self.dilation,), padding="VALID",
-                           dtype=self.dtype)  # fmt: skip
+                           dtype=self.dtype, conv_general_dilated=few_row_conv)  # fmt: skip
             return conv(xin), xin[..., xin.shape[-2] - pad :, :]
         if self.causal:
             padding = ((pad, 0),)
@@ -72,7 +72,8 @@ class Conv1D(nn.Module):
                 raise ValueError(f"non-causal Conv1D needs an odd kernel for 'same' length, got {self.kernel_size}")
             padding = ((pad // 2, pad // 2),)
         return nn.Conv(
-            self.features, (self.kernel_size,), kernel_dilation=(self.dilation,), padding=padding, dtype=self.dtype
+            self.features, (self.kernel_size,), kernel_dilation=(self.dilation,), padding=padding, dtype=self.dtype,
+            conv_general_dilated=few_row_conv,  # a streamed chunk's 1 x 1 convolutions (kernel 1: no padding)
         )(x.astype(self.dtype))
 
 
@@ -178,3 +179,32 @@ def few_row_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_e
         [jax.lax.dot_general(flat[i], rhs, numbers, precision, preferred_element_type) for i in range(rows)]
     )  # [rows, *rhs free]
     return out.reshape(*lhs.shape[:n_free], *out.shape[1:])
+
+
+def few_row_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None, dimension_numbers=None,
+                 feature_group_count=1, precision=None, preferred_element_type=None):  # fmt: skip
+    """``lax.conv_general_dilated`` for :class:`Conv1D` (``nn.Conv(conv_general_dilated=...)``): a streaming
+    chunk's convolution, whose output has at most ``FEW_ROWS`` frames in all (batch x time), runs on CPU as
+    :func:`few_row_dot_general` of each output frame's input window with the kernel as a ``[k * C_in, C_out]``
+    matrix. XLA's CPU convolution of so few frames reads the weights far below the memory's rate (the paper-size
+    tokenizer's streaming decode spent most of its time in them). Only the 1D, stride-1, unpadded, ungrouped,
+    channels-last case (what Conv1D streams, and its 1 x 1 convolutions) takes that path; any other call, more
+    rows, or another backend is ``lax.conv_general_dilated`` itself.
+    """
+    k = rhs.shape[0]
+    d = 1 if rhs_dilation is None else int(rhs_dilation[0])
+    t_out = lhs.shape[1] - (k - 1) * d if lhs.ndim == 3 else 0
+    unpadded = padding == "VALID" or (not isinstance(padding, str) and all(tuple(p) == (0, 0) for p in padding))
+    simple = (
+        lhs.ndim == 3 and tuple(window_strides) == (1,) and unpadded and feature_group_count == 1
+        and (lhs_dilation is None or tuple(lhs_dilation) == (1,))
+        and tuple(dimension_numbers.lhs_spec) == (0, 2, 1) and tuple(dimension_numbers.rhs_spec) == (2, 1, 0)
+        and tuple(dimension_numbers.out_spec) == (0, 2, 1)
+    )  # fmt: skip
+    if not simple or not 1 <= lhs.shape[0] * t_out <= FEW_ROWS or jax.default_backend() != "cpu":
+        return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
+                                            dimension_numbers, feature_group_count, precision=precision,
+                                            preferred_element_type=preferred_element_type)  # fmt: skip
+    windows = jnp.concatenate([lhs[:, j * d : j * d + t_out] for j in range(k)], axis=-1)  # [B, T_out, k * C_in]
+    kernel = rhs.reshape(k * rhs.shape[1], rhs.shape[2])
+    return few_row_dot_general(windows, kernel, (((2,), (0,)), ((), ())), precision, preferred_element_type)
