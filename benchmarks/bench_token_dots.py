@@ -5,8 +5,9 @@
 A token step of the paper-size planner (8 blocks of width 512, MLP ratio 4, a 1027-way head) reads every weight
 once; here only its 33 products run, in a jitted ``lax.scan`` of 19 steps as planning runs them, on random
 weights, for the 2 rows of classifier-free guidance (cond and uncond stacked), 1 row, the 2 rows as two
-independent 1-row chains, and (``--devices 2``: two XLA host devices) one row on each device. What a step of
-``bench_planner.py`` costs beyond these is attention, norms and sampling.
+independent 1-row chains, the 2 rows with each product run row by row (how planning runs them now:
+scemos_jax.models.layers.few_row_dot_general), and (``--devices 2``: two XLA host devices) one row on each
+device. What a step of ``bench_planner.py`` costs beyond these is attention, norms and sampling.
 """
 
 from __future__ import annotations
@@ -50,6 +51,16 @@ def main() -> None:
     def two_chains(x, params, head):
         return jnp.concatenate([steps(x[:1], params, head), steps(x[1:], params, head)])
 
+    def row_by_row(x, params, head):  # each product one row at a time (layers.few_row_dot_general: planning now)
+        def body(x, _):
+            rows = lambda h, a: jnp.concatenate([h[i : i + 1] @ a for i in range(h.shape[0])])  # noqa: E731
+            for a, b, c, d in params:
+                x = x + rows(rows(x, a)[:, :w], b)
+                x = x + rows(jax.nn.gelu(rows(x, c)), d)
+            return x + rows(x, head)[:, :w] * 1e-3, None
+
+        return jax.lax.scan(body, x, None, length=STEPS)[0]
+
     def ms_per_step(f, *a):
         jax.block_until_ready(f(*a))
         times = []
@@ -63,7 +74,8 @@ def main() -> None:
     print(f"device: {jax.devices()[0].platform} x{jax.device_count()}, jax {jax.__version__}; load average "
           f"{os.getloadavg()[0]:.2f}; {nbytes / 1e6:.1f} MB of weights per step")  # fmt: skip
     rows = {"2 rows (guidance, stacked)": (jax.jit(steps), x2), "1 row": (jax.jit(steps), x2[:1]),
-            "2 rows as two 1-row chains": (jax.jit(two_chains), x2)}  # fmt: skip
+            "2 rows as two 1-row chains": (jax.jit(two_chains), x2),
+            "2 rows, each product row by row": (jax.jit(row_by_row), x2)}  # fmt: skip
     if args.devices > 1:
         from jax.sharding import Mesh, NamedSharding
         from jax.sharding import PartitionSpec as P
@@ -73,7 +85,7 @@ def main() -> None:
         rows["2 rows, one per device"] = (f, jax.device_put(x2, NamedSharding(mesh, P("r"))))
     for name, (f, x) in rows.items():
         t = ms_per_step(f, x, params, head)
-        print(f"{name:>28}: {t:.2f} ms a step ({nbytes / t / 1e6:.1f} GB/s of weights read)", flush=True)
+        print(f"{name:>32}: {t:.2f} ms a step ({nbytes / t / 1e6:.1f} GB/s of weights read)", flush=True)
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 
