@@ -5,7 +5,7 @@
 Stages: BEV render (Mitsuba), frozen encoders (image + text, ONNX Runtime), planning (8 layers x 512, 20
 tokens, classifier-free guidance, KV cache), causal decoding with a heightmap re-sampled per token (tokenizer
 width 512, K = 1024 x 512), trajectory refinement. Weights are random (latency does not depend on them); the
-first call compiles and is not counted. The paper reports ~8 s per 80 frames on a V100; the floor here is 2 s
+first call compiles and is not counted. The paper reports ~8 s per 80 frames on a V100; the target here is 0.35 s
 on 2 CPU cores. ``--candidates 8`` times the best of 8 plans per segment (``scemos generate --candidates 8``).
 """
 

@@ -8,7 +8,9 @@ Streaming: the causal layers also run on a chunk of new frames at a time, given 
 ``(k - 1) * dilation`` inputs of each causal convolution (zeros before the first chunk, which is exactly the
 left zero padding of the whole-sequence call). They then return ``(output, new_state)``; chunk by chunk, the
 outputs equal the whole-sequence call's (tests/test_tokenizer.py). ``state`` is a tuple with one array per
-causal convolution, in call order; :func:`conv_state_shape` gives each one's shape.
+causal convolution, in call order; :func:`conv_state_shape` gives each one's shape. A streamed chunk has only a
+few frames, and on CPU its convolutions of at most ``FEW_ROWS`` output frames run as per-frame products
+(:func:`few_row_conv`), which XLA runs far faster than a convolution of so few frames.
 """
 
 from __future__ import annotations

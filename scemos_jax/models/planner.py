@@ -27,7 +27,10 @@ batched forward.
 
 Decoding (:func:`generate`) is one jitted function: a prefill pass computes the prefix keys/values, then a
 ``lax.scan`` over positions runs one token per step against a fixed-size KV cache. Its shapes depend only on
-(batch, text length, number of tokens), so it compiles once per shape, never per token or per prompt.
+(batch, text length, number of tokens), so it compiles once per shape, never per token or per prompt. The
+unconditional rows' prefix depends on the weights and the shapes only; ``generate(uncond_cache=)`` keeps it between
+calls (the generation loop does), so that only the conditional rows are prefilled. On CPU, a token step's products
+of its 2 guidance rows run row by row (:func:`scemos_jax.models.layers.few_row_dot_general`).
 
 Pre-LN blocks: ``x + Attn(LN(x))``, ``x + MLP(LN(x))``, a final LN and a linear head to ``V`` logits.
 
