@@ -85,3 +85,15 @@ def test_few_row_convolution_equals_the_convolution(kernel, dilation):
         few = nn.Conv(7, (kernel,), kernel_dilation=(dilation,), conv_general_dilated=layers.few_row_conv, **kw)
         params = few.init(jax.random.key(0), x)
         assert "conv_general_dilated" in [e.primitive.name for e in jax.make_jaxpr(few.apply)(params, x).jaxpr.eqns]
+
+
+def test_few_row_convolution_takes_lax_arguments_as_lax_does():
+    """Called as lax.conv_general_dilated is (a string layout, no dimension numbers object), few_row_conv gives
+    its result (the plain path)."""
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(1, 3, 4)).astype(np.float32))
+    w = jnp.asarray(rng.normal(size=(3, 4, 5)).astype(np.float32))
+    spec = ("NWC", "WIO", "NWC")
+    want = jax.lax.conv_general_dilated(x, w, (1,), "VALID", dimension_numbers=spec)
+    got = layers.few_row_conv(x, w, (1,), "VALID", dimension_numbers=spec)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)

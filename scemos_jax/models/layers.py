@@ -21,6 +21,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax.lax import ConvDimensionNumbers
 
 
 class LayerNorm(nn.Module):
@@ -200,6 +201,7 @@ def few_row_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilat
     simple = (
         lhs.ndim == 3 and tuple(window_strides) == (1,) and unpadded and feature_group_count == 1
         and (lhs_dilation is None or tuple(lhs_dilation) == (1,))
+        and isinstance(dimension_numbers, ConvDimensionNumbers)  # flax's; a string spec takes the plain path
         and tuple(dimension_numbers.lhs_spec) == (0, 2, 1) and tuple(dimension_numbers.rhs_spec) == (2, 1, 0)
         and tuple(dimension_numbers.out_spec) == (0, 2, 1)
     )  # fmt: skip
