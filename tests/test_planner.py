@@ -198,7 +198,7 @@ def test_uncond_cache_keeps_the_null_prefix_and_gives_the_same_plan(kind):
         np.testing.assert_array_equal(np.asarray(cached.tokens), np.asarray(plain.tokens))
         np.testing.assert_allclose(np.asarray(cached.logits), np.asarray(plain.logits), atol=1e-5, rtol=1e-5)
         assert len(cache) == 1  # every prompt here has the same shapes (8 text slots after trimming)
-    # a prompt of more slots has other shapes: a second entry, and the plan still equals the uncached one
+    # a planner of longer texts (its own dict: one per parameter set): keyed by its 12 slots, the same plan
     text = jax.random.normal(jax.random.PRNGKey(4), (1, 12, cfg.text_dim))
     long = tiny(max_text_tokens=12, **extra)
     m2, params2 = init(long)
