@@ -39,27 +39,22 @@ def main() -> None:
     head = jnp.asarray(rng.normal(size=(w, VOCAB)).astype(np.float32) * 0.02)
     nbytes = sum(x.nbytes for x in jax.tree.leaves((params, head)))
 
-    def steps(x, params, head):
+    from scemos_jax.models.layers import few_row_dot_general
+
+    def steps(x, params, head, mm=jnp.matmul):
         def body(x, _):
             for a, b, c, d in params:
-                x = x + (x @ a)[:, :w] @ b
-                x = x + jax.nn.gelu(x @ c) @ d
-            return x + (x @ head)[:, :w] * 1e-3, None
+                x = x + mm(mm(x, a)[:, :w], b)
+                x = x + mm(jax.nn.gelu(mm(x, c)), d)
+            return x + mm(x, head)[:, :w] * 1e-3, None
 
         return jax.lax.scan(body, x, None, length=STEPS)[0]
 
     def two_chains(x, params, head):
         return jnp.concatenate([steps(x[:1], params, head), steps(x[1:], params, head)])
 
-    def row_by_row(x, params, head):  # each product one row at a time (layers.few_row_dot_general: planning now)
-        def body(x, _):
-            rows = lambda h, a: jnp.concatenate([h[i : i + 1] @ a for i in range(h.shape[0])])  # noqa: E731
-            for a, b, c, d in params:
-                x = x + rows(rows(x, a)[:, :w], b)
-                x = x + rows(jax.nn.gelu(rows(x, c)), d)
-            return x + rows(x, head)[:, :w] * 1e-3, None
-
-        return jax.lax.scan(body, x, None, length=STEPS)[0]
+    def row_by_row(x, params, head):  # the products as planning runs them now
+        return steps(x, params, head, lambda h, a: few_row_dot_general(h, a, (((1,), (0,)), ((), ()))))
 
     def ms_per_step(f, *a):
         jax.block_until_ready(f(*a))
