@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from scemos_jax.evaluation import generation_metrics as gm
 from scemos_jax.evaluation.generation_metrics import (
@@ -180,6 +181,33 @@ def test_r_precision_pools_use_distinct_texts_and_shrink():
         r_precision(text, text, np.zeros(100))
     with pytest.raises(ValueError, match="needs >= 2"):
         r_precision(text, text, ids, pool_size=1)
+
+
+def test_r_precision_bound_by_hand_and_above_every_class_level_evaluator():
+    ids = np.arange(200) % 100  # 100 distinct texts, each twice
+    g = np.random.default_rng(0)
+    # a motion that tells its text: 1; one class of equally frequent texts: k / P exactly (every pool a P-way tie)
+    assert gm.r_precision_bound(ids, list(ids), rng=g)["top1"] == 1.0
+    one = gm.r_precision_bound(ids, [0] * 200, rng=g)
+    assert one["pool_size"] == 32 and one["top1"] == pytest.approx(1 / 32) and one["top3"] == pytest.approx(3 / 32)
+    # frequencies decide within a class: texts 0 (3 rows) and 1 (1 row) of one class, pools of both: the Bayes
+    # ranking puts text 0 first, right for 3 of the 4 motions at top-1 and for all at top-2
+    two = gm.r_precision_bound([0, 0, 0, 1], ["c"] * 4, top_k=2, rng=g)
+    assert two == {"top1": 0.75, "top2": 1.0, "pool_size": 2}
+    # counts given from elsewhere replace the rows' own; a class unseen with the true text scores it 0 (last place)
+    assert gm.r_precision_bound([0, 1], ["c", "c"], counts={("c", 1): 5}, rng=g)["top1"] == 0.5
+    # 10 classes of 10 texts: no evaluator whose embedding knows only the class beats the bound
+    cls = (ids // 10).tolist()
+    centre = g.normal(size=(10, 8))
+    rp = repeated(lambda r: r_precision(centre[cls] + 0.01 * g.normal(size=(200, 8)), centre[cls], ids, rng=r), 10)
+    bound = repeated(lambda r: gm.r_precision_bound(ids, cls, rng=r), 10)
+    assert rp["top1"]["mean"] <= bound["top1"]["mean"] + 0.02
+    # each pool holds X ~ hypergeometric(99 texts, 9 of the class, 31 drawn) other texts of the motion's class,
+    # all as frequent as the true one: the bound is E[1 / (1 + X)] = 0.3073
+    x = np.arange(10)
+    assert bound["top1"]["mean"] == pytest.approx((scipy.stats.hypergeom(99, 9, 31).pmf(x) / (1 + x)).sum(), abs=0.01)
+    with pytest.raises(ValueError, match="3 text ids but 2 classes"):
+        gm.r_precision_bound([0, 1, 2], [0, 1])
 
 
 def test_matching_score_by_hand():

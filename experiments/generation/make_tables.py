@@ -320,6 +320,26 @@ def tables(results: Path) -> str:
             cells = [f"{v['ambiguous']} / {v['scored_with_target']}" for v in r["splits"].values()]
             out.append(f"| {r['world']} | {r['distinct_texts']} | " + " | ".join(cells) + " |")
         out.append("")
+    bounds = [_load(p) for p in sorted(results.glob("r-precision-bound-*.json"))]
+    if bounds:
+        out.append("**What R-precision can reach from the motion alone** "
+                   "(`experiments/evaluator/r_precision_bound.py`: the expected R@1 / R@3 of the Bayes-optimal "
+                   "evaluator that knows of a motion only its class, pools of 32 as `scemos eval generation`; a "
+                   "walk's target label is not in the motion, nor are colours and synonyms):")  # fmt: skip
+        out.append("")
+        readings = [k for k in bounds[0] if isinstance(bounds[0][k], dict) and "top1" in bounds[0][k]]
+        out.append("| world | split | annotations (texts) | " + " | ".join(f"`{k}`" for k in readings) + " |")
+        out.append("|---|---|---|" + "---|" * len(readings))
+        for r in bounds:
+            cells = [f"{r[k]['top1']['mean']:.3f} / {r[k]['top3']['mean']:.3f} ({r[k]['classes']})" for k in readings]
+            out.append(f"| {r['world']} | {r['split']} | {r['annotations']} ({r['distinct_texts']}) | "
+                       + " | ".join(cells) + " |")  # fmt: skip
+        out.append("")
+        out.append("Each cell is R@1 / R@3 (classes). The readings: `kind_label` the kind of action and the object's "
+                   "label (an upper bound), `kind_touch` the label only where the body touches the object, `motion` "
+                   "also a walk to furniture the same as a walk to a free spot, `kind` the kind alone, `text` every "
+                   "text its own class (the check: 1).")  # fmt: skip
+        out.append("")
     demos = demo_runs(results)
     if demos:
         out.append("**Whole `scemos demo` runs** (one command each, world to evaluation; wall time and the evaluation "

@@ -6,6 +6,8 @@ their code); their inputs are evaluator embeddings, float arrays [N, D]:
 * :func:`frechet_distance` — FID between Gaussian fits of two embedding sets.
 * :func:`diversity` — mean distance between randomly paired motion embeddings.
 * :func:`r_precision` — top-1/2/3 retrieval accuracy of a motion's text from a pool of texts.
+* :func:`r_precision_bound` — the highest expected R-precision of an evaluator that sees only what a motion
+  reveals of its text (a class), under :func:`r_precision`'s protocol.
 * :func:`matching_score` — MM-Dist, the mean motion-to-own-text embedding distance.
 * :func:`repeated` — run a sampling metric several times: mean and 95 % confidence half-width, as HumanML3D
   reports them.
@@ -187,6 +189,53 @@ def r_precision(
         d_others = np.linalg.norm(m[i] - table[others], axis=-1)
         ranks[i] = int((d_others <= d_true).sum())
     out = {f"top{k}": float((ranks < k).mean()) for k in range(1, top_k + 1)}
+    out["pool_size"] = p
+    return out
+
+
+def r_precision_bound(
+    text_ids,
+    classes,
+    *,
+    counts: dict | None = None,
+    pool_size: int = 32,
+    top_k: int = 3,
+    rng: np.random.Generator | None = None,
+) -> dict[str, float]:
+    """The expected R-precision of the best evaluator that knows of each motion only its class.
+
+    Row i is a motion with text ``text_ids[i]`` and class ``classes[i]`` (any hashable: what the motion shows of
+    its text, e.g. the kind of action). Pools are drawn as :func:`r_precision` draws them (the true text and
+    ``P - 1`` other distinct texts of ``text_ids``). The Bayes-optimal ranking of a pool given the motion's class
+    c orders its texts by ``counts[(c, text)]``, how often class c comes with that text (default: counted over
+    these rows); texts of other classes score 0. Ties are in random order, so the true text tied with n others
+    at the first place counts ``1 / (n + 1)`` to top-1. Classes equal to the texts give 1; one class whose texts
+    are equally frequent gives ``k / P``. Returns ``{"top1": ..., "top{top_k}": ..., "pool_size": P}``."""
+    ids = np.asarray(text_ids).reshape(-1)
+    if len(classes) != len(ids):
+        raise ValueError(f"r_precision_bound: {len(ids)} text ids but {len(classes)} classes")
+    if top_k < 1:
+        raise ValueError(f"r_precision_bound: top_k must be >= 1, got {top_k}")
+    if counts is None:
+        counts = {}
+        for c, t in zip(classes, ids.tolist()):
+            counts[(c, t)] = counts.get((c, t), 0) + 1
+    rng = np.random.default_rng() if rng is None else rng
+    table, own = np.unique(ids, return_inverse=True)
+    u = len(table)
+    p = min(pool_size, u)
+    if p < 2:
+        raise ValueError(f"r_precision_bound: pool of {p} text(s) (pool_size={pool_size}, {u} distinct texts)")
+    k = np.arange(1, top_k + 1)
+    total = np.zeros(top_k)
+    for i, c in enumerate(classes):
+        others = rng.choice(u - 1, p - 1, replace=False)
+        others = others + (others >= own[i])
+        mine = counts.get((c, int(table[own[i]])), 0)
+        score = np.asarray([counts.get((c, int(t)), 0) for t in table[others]])
+        above, tie = int((score > mine).sum()), int((score == mine).sum())
+        total += np.clip((k - above) / (tie + 1), 0.0, 1.0)
+    out = {f"top{j}": float(v / len(ids)) for j, v in zip(k, total)}
     out["pool_size"] = p
     return out
 
