@@ -327,18 +327,40 @@ def tables(results: Path) -> str:
                    "evaluator that knows of a motion only its class, pools of 32 as `scemos eval generation`; a "
                    "walk's target label is not in the motion, nor are colours and synonyms):")  # fmt: skip
         out.append("")
-        readings = [k for k in bounds[0] if isinstance(bounds[0][k], dict) and "top1" in bounds[0][k]]
+        readings = [k for k in bounds[0] if isinstance(bounds[0][k], dict) and "blind" in bounds[0][k]]
         out.append("| world | split | annotations (texts) | " + " | ".join(f"`{k}`" for k in readings) + " |")
         out.append("|---|---|---|" + "---|" * len(readings))
         for r in bounds:
-            cells = [f"{r[k]['top1']['mean']:.3f} / {r[k]['top3']['mean']:.3f} ({r[k]['classes']})" for k in readings]
+            cells = [f"{r[k]['top1']['mean']:.3f} / {r[k]['top3']['mean']:.3f} ({r[k]['classes']}; blind "
+                     f"{r[k]['blind']['top1']['mean']:.3f})" for k in readings]  # fmt: skip
             out.append(f"| {r['world']} | {r['split']} | {r['annotations']} ({r['distinct_texts']}) | "
                        + " | ".join(cells) + " |")  # fmt: skip
         out.append("")
-        out.append("Each cell is R@1 / R@3 (classes). The readings: `kind_label` the kind of action and the object's "
-                   "label (an upper bound), `kind_touch` the label only where the body touches the object, `motion` "
-                   "also a walk to furniture the same as a walk to a free spot, `kind` the kind alone, `text` every "
+        out.append("Each cell is R@1 / R@3 (classes; R@1 blind to how often each text of a class is said, the ceiling "
+                   "of a contrastive evaluator that recognises the class). The readings: `kind_label` the kind of "
+                   "action and the object's label (an upper bound), `kind_touch` the label only where the body "
+                   "touches the object, `motion` also walks to furniture and to free spots one class and chairs, "
+                   "sofas and stools one seat (what this world's motion shows), `kind` the kind alone, `text` every "
                    "text its own class (the check: 1).")  # fmt: skip
+        out.append("")
+        for r in bounds:
+            if r.get("evaluator"):
+                e = r["evaluator"]
+                near = ", ".join(f"`{k}` {v:.3f}" for k, v in e["nearest_text_of_the_class"].items())
+                out.append(f"On {r['world']}, the evaluator `{e['workdir']}` (step {e['step']}) scores R@1 "
+                           f"{e['top1']:.3f} on the real motions; the text nearest to a motion is of its class: "
+                           f"{near}.")  # fmt: skip
+        out.append("")
+    for r in (_load(p) for p in sorted(results.glob("evaluator-curve-*.json"))):
+        out.append(f"**The evaluator's R-precision against its training steps** (`experiments/evaluator/curve.py`: "
+                   f"{r['name']}, trained on `{r['dataset']}`; the real motions of each split against their "
+                   f"texts):")  # fmt: skip
+        out.append("")
+        out.append("| step | val R@1 | val R@3 | test R@1 | test R@3 |")
+        out.append("|---|---|---|---|---|")
+        for q in r["points"]:
+            out.append(f"| {q['step']} | {q['val']['top1']:.3f} | {q['val']['top3']:.3f} | {q['test']['top1']:.3f} | "
+                       f"{q['test']['top3']:.3f} |")  # fmt: skip
         out.append("")
     demos = demo_runs(results)
     if demos:
