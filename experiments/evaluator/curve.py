@@ -2,11 +2,13 @@
 test: the curve that picks the evaluator's training length (on val) and gives the ceiling of every generated row
 (on test).
 
-    scemos train evaluator --config experiments/evaluator/default.py:cpu --workdir runs/ev-b64 \\
-        --config.data.path=runs/cpu60/world --config.train.steps=3000 --config.train.batch_size=64 \\
+    scemos train evaluator --config experiments/evaluator/default.py:cpu --workdir runs/ev-b32 \\
+        --config.data.path=runs/cpu60/world --config.train.steps=3000 \\
         --config.train.ckpt_every=250 --config.train.keep_checkpoints=12
-    python experiments/evaluator/curve.py --workdir runs/ev-b64 --name "batch 64" \\
-        --out experiments/generation/results/evaluator-curve-rooms60-b64.json
+    python experiments/evaluator/curve.py --workdir runs/ev-b32 --name "the :cpu evaluator" \\
+        --out experiments/generation/results/evaluator-curve-rooms60-b32.json
+
+(``runs/cpu60``: ``scemos demo --size cpu --out runs/cpu60``; the committed curve's run was stopped at step 1651.)
 
 Each point is the protocol of ``scemos eval evaluator`` (pools of 32 distinct texts, 20 repeats) at that step.
 """
