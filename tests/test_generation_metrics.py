@@ -196,12 +196,15 @@ def test_r_precision_bound_by_hand_and_above_every_class_level_evaluator():
     assert two == {"top1": 0.75, "top2": 1.0, "pool_size": 2}
     # counts given from elsewhere replace the rows' own; a class unseen with the true text scores it 0 (last place)
     assert gm.r_precision_bound([0, 1], ["c", "c"], counts={("c", 1): 5}, rng=g)["top1"] == 0.5
-    # 10 classes of 10 texts: no evaluator whose embedding knows only the class beats the bound
+    # 10 classes of 10 equally frequent texts. An evaluator that knows the class and nothing else (motions at their
+    # class's centre, each text a little off it, in no order) ranks a class's texts at random: it reaches the bound
     cls = (ids // 10).tolist()
     centre = g.normal(size=(10, 8))
-    rp = repeated(lambda r: r_precision(centre[cls] + 0.01 * g.normal(size=(200, 8)), centre[cls], ids, rng=r), 10)
-    bound = repeated(lambda r: gm.r_precision_bound(ids, cls, rng=r), 10)
-    assert rp["top1"]["mean"] <= bound["top1"]["mean"] + 0.02
+    text = centre[cls] + 0.01 * g.normal(size=(100, 8))[ids]
+    rp = repeated(lambda r: r_precision(centre[cls], text, ids, rng=r), 20)
+    bound = repeated(lambda r: gm.r_precision_bound(ids, cls, rng=r), 20)
+    assert rp["top1"]["mean"] == pytest.approx(bound["top1"]["mean"], abs=0.03)
+    assert rp["top3"]["mean"] == pytest.approx(bound["top3"]["mean"], abs=0.03)
     # each pool holds X ~ hypergeometric(99 texts, 9 of the class, 31 drawn) other texts of the motion's class,
     # all as frequent as the true one: the bound is E[1 / (1 + X)] = 0.3073
     x = np.arange(10)
