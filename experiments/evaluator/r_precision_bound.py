@@ -76,6 +76,7 @@ def annotation_classes(ds, split: str | None = None) -> list[tuple[int, str, str
 
 
 def class_of(kind: str, label: str | None, reading: str, tid: int):
+    """The class of an annotation (kind, target label, text index ``tid``) under ``reading`` (module docstring)."""
     if reading == "text":
         return tid
     if reading == "kind":
@@ -105,10 +106,10 @@ def bound(test, every, reading: str, *, blind: bool = False, repeats: int = R_PR
     return out
 
 
-def evaluator_classes(workdir: Path, ds, split: str, test) -> dict:
+def evaluator_classes(workdir: Path, ds, split: str, test, every) -> dict:
     """A trained evaluator on the split's real motions: its R-precision, and per reading how often the text
     nearest to a motion (among the split's distinct texts) is of the motion's class: where it falls short of the
-    bound, recognising the class or ranking the texts within it."""
+    bound, recognising the class or ranking the texts within it. A text said of several classes is of each."""
     from scemos_jax.training.evaluator_run import load_evaluator, text_motion_metrics
 
     ev = load_evaluator(workdir, dataset=ds)
@@ -118,11 +119,13 @@ def evaluator_classes(workdir: Path, ds, split: str, test) -> dict:
     tids = np.unique(segs[:, 3])
     table = ev.embed_texts(tids)
     nearest = tids[((m[:, None, :] - table[None]) ** 2).sum(-1).argmin(1)]
-    info = {t: (k, lab) for t, k, lab in test}
+    said = {}  # text -> the (kind, label) pairs it is said of anywhere ("stand up" of chairs, sofas and stools)
+    for t, k, lab in every:
+        said.setdefault(t, set()).add((k, lab))
     out = {"workdir": str(workdir), "step": int(ev.state.step), "top1": rp["top1"]["mean"],
            "top3": rp["top3"]["mean"], "nearest_text_of_the_class": {}}  # fmt: skip
     for reading in READINGS:
-        same = [class_of(*info[int(n)], reading, int(n)) == class_of(k, lab, reading, t)
+        same = [class_of(k, lab, reading, t) in {class_of(*kl, reading, int(n)) for kl in said[int(n)]}
                 for n, (t, k, lab) in zip(nearest, test)]  # fmt: skip
         out["nearest_text_of_the_class"][reading] = float(np.mean(same))
     return out
@@ -149,7 +152,7 @@ def main(argv=None) -> int:
         print(f"{reading:>10}: R@1 {r['top1']['mean']:.3f} +- {r['top1']['conf95']:.3f}, R@3 {r['top3']['mean']:.3f} "
               f"({r['classes']} classes); blind to text frequencies R@1 {r['blind']['top1']['mean']:.3f}")  # fmt: skip
     if args.evaluator:
-        e = rec["evaluator"] = evaluator_classes(args.evaluator, ds, args.split, test)
+        e = rec["evaluator"] = evaluator_classes(args.evaluator, ds, args.split, test, every)
         print(f"evaluator step {e['step']}: R@1 {e['top1']:.3f}; nearest text of the motion's class: "
               + ", ".join(f"{k} {v:.3f}" for k, v in e["nearest_text_of_the_class"].items()))  # fmt: skip
     if args.out:
