@@ -90,3 +90,47 @@ def test_demo_redoes_an_evaluation_of_another_planner_step_or_selection(tmp_path
                  ("goal_boxes", None)):
         path.write_text(json.dumps({**want, k: v}))
         assert not _is_current(path, want), k
+
+
+def test_recipe_rows_change_one_field_of_the_run_and_share_the_rest(tmp_path, monkeypatch):
+    """experiments/generation/recipe_rows.py: the row's DemoConfig is the run's with the row's field changed (the
+    table names it by that field), the world is linked, the evaluator, refiner and the row's shared files are
+    copies, and an unfinished run is refused by name."""
+    import json
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))
+    from experiments.generation import recipe_rows
+    from experiments.generation.make_tables import demo_command
+
+    run = tmp_path / "cpu60"
+    with pytest.raises(FileNotFoundError, match=r"report\.json: not found"):
+        recipe_rows.row_config(run, "a5")
+    base = dataclasses.replace(SIZES["cpu"], seed=1)
+    for part in ("world/dataset.json", "evaluator/ckpt", "run/refiner/ckpt", "run/tokenizer/ckpt", "grounding.npz",
+                 "grounding_tune.npz"):  # fmt: skip
+        (run / part).parent.mkdir(parents=True, exist_ok=True)
+        (run / part).write_text(part)
+    (run / "report.json").write_text(json.dumps({"config": {**dataclasses.asdict(base), "gone_field": 1}}))
+
+    a5 = recipe_rows.row_config(run, "a5")
+    assert a5 == dataclasses.replace(base, tokenizer="experiments/tokenizer/a1_no_scene.py:cpu")
+    assert "tokenizer=experiments/tokenizer/a1_no_scene.py:cpu" in demo_command(dataclasses.asdict(a5))
+    assert recipe_rows.row_config(run, "a6") == dataclasses.replace(base, image_encoder="efficientnet-lite0")
+
+    out = tmp_path / "a5"
+    recipe_rows.share(run, out, "a5")
+    assert (out / "world").is_symlink() and (out / "world" / "dataset.json").read_text() == "world/dataset.json"
+    for part in ("evaluator/ckpt", "run/refiner/ckpt", "grounding.npz", "grounding_tune.npz"):
+        assert not (out / part).is_symlink() and (out / part).read_text() == part
+    assert not (out / "run" / "tokenizer").exists()  # A5 trains its own (A1) tokenizer
+    (out / "grounding.npz").write_text("kept")
+    recipe_rows.share(run, out, "a5")  # resuming keeps what is there
+    assert (out / "grounding.npz").read_text() == "kept"
+
+    recipe_rows.share(run, tmp_path / "a6", "a6")
+    assert (tmp_path / "a6" / "run" / "tokenizer" / "ckpt").exists()
+    assert not (tmp_path / "a6" / "grounding.npz").exists()  # its grounding examples hold its own encoder's features
+    (run / "run" / "refiner" / "ckpt").unlink()
+    (run / "run" / "refiner").rmdir()
+    with pytest.raises(FileNotFoundError, match="refiner: not found"):
+        recipe_rows.share(run, tmp_path / "a5b", "a5")
