@@ -450,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="demo: `make demo` (~15 min; the recipe's levers on 8 rooms); demo-plain: the demo before it "
                    "(the paper's planner); cpu: the CPU recipe (60 rooms, ego view, view goal head on DINOv2's 16 x 16 "
                    "patches, trained on grounding examples and then alone on 480 more rooms, best of 8 plans up to "
-                   "32 by violations and the goal head's target; 53-108 min on 2 cores; --rooms 24: 69 min); "
+                   "32 by violations and the goal head's target; 54 min on 2 quiet cores; --rooms 24: 69 min); "
                    "cpu-goal, cpu-ground: the recipes before it (experiments/generation/README.md)")  # fmt: skip
     q.add_argument(
         "--goal-weight",

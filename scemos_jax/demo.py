@@ -356,8 +356,9 @@ def _markdown(r: dict) -> str:
 # "demo-plain" is the demo before it (the paper's planner on the corner view, 300 steps); "cpu" is the CPU recipe
 # of experiments/generation/README.md (60 rooms, the goal head on DINOv2's 16 x 16 patches, 240 rooms of grounding
 # examples, 2000 planner steps, then the goal head trained alone on 480 more rooms, the best of 8 plans, up to 32,
-# by violations and the goal head's target; 108 min as one command; at 24 rooms 69 min, with lower goal accuracy
-# and more violations); the others are the recipes measured before it, kept so that their rows can be rerun.
+# by violations and the goal head's target; 54 min as one command on quiet cores, 108 min sharing them; at 24 rooms
+# 69 min, with lower goal accuracy and more violations); the others are the recipes measured before it, kept so that
+# their rows can be rerun.
 _LEVERS = dict(view="ego", goal_weight=1.0, goal_head="view", goal_input=True, goal_teacher_prob=1.0,
                goal_every_token=True, token_keep_prob=0.5)  # fmt: skip
 _RECIPE = dict(num_scenes=24, view="ego", planner_steps=2000, refiner_steps=600, evaluator_steps=500, goal_weight=1.0)
@@ -375,7 +376,9 @@ SIZES = {
                        image_encoder="dinov2-imgfocus+g16", temperature=1.6, goal_views=4),
     "demo-plain": DemoConfig(),
     # from true / random headings: goal accuracy 0.748 / 0.631 and scene violations 0.003 / 0.005 of the frames with
-    # 8 goal views (seed 1: 0.672 / 0.623 and 0.003 / 0.010), 0.730 / 0.604 and 0.004 / 0.007 with one view, and
+    # 8 goal views (seed 1: 0.672 / 0.623 and 0.003 / 0.010; run again from nothing on another machine, 53.8 min:
+    # 0.784 / 0.586 and 0.005 / 0.005, demo-cpu-rooms60-distinct-rerun.json), 0.730 / 0.604 and 0.004 / 0.007 with
+    # one view, and
     # 0.721 / 0.577, 0.015 / 0.016 before plans were scored from the goal's footprint and only a named box was exempt
     # (53.1 min as one command, demo-cpu-rooms60-distinct.json); before texts named one object (distinct_texts=False),
     # 0.613 / 0.568 and 0.013 / 0.016 with the goal head on the 16 x 16 grid (dinov2-imgfocus+g16) read at its
