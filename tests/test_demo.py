@@ -127,6 +127,11 @@ def test_recipe_rows_change_one_field_of_the_run_and_share_the_rest(tmp_path, mo
     recipe_rows.share(run, out, "a5")  # resuming keeps what is there
     assert (out / "grounding.npz").read_text() == "kept"
 
+    (out / "report.json").write_text(json.dumps({"config": dataclasses.asdict(a5), "seconds": {"total": 60.0}}))
+    rec = recipe_rows.mark_shared(out / "report.json", run, "a5")  # the table says its time leaves these out
+    assert json.loads((out / "report.json").read_text()) == rec
+    assert rec["shared"] == {"run": str(run), "row": "a5", "parts": list(recipe_rows.SHARED["a5"])}
+
     recipe_rows.share(run, tmp_path / "a6", "a6")
     assert (tmp_path / "a6" / "run" / "tokenizer" / "ckpt").exists()
     assert not (tmp_path / "a6" / "grounding.npz").exists()  # its grounding examples hold its own encoder's features

@@ -77,6 +77,13 @@ DEFAULT_RUN_ROWS = (
 DEFAULT_RUN_SEEDS = (
     ("demo-cpu-rooms60-distinct-seed1", ((ONE_VIEW, "recipe60d-s1-v1"), (ANY_BOX, "recipe60d-s1-any"))),
 )
+# the CPU recipe run again from nothing on one machine, and Table 1's rows at its scale on that run
+# (recipe_rows.py: the run with one stage swapped, scored by its evaluator)
+RERUN = "demo-cpu-rooms60-distinct-rerun"
+RERUN_ROWS = (("A5: its planner over the scene-agnostic tokenizer (A1; recipe_rows.py --row a5)",
+               "demo-cpu-rooms60-distinct-a5"),
+              ("A6: the recipe on EfficientNet-Lite0 view features (recipe_rows.py --row a6)",
+               "demo-cpu-rooms60-distinct-a6"))  # fmt: skip
 BIG_WORLD_ORACLE = "recipe60-oracle-tokens"  # its true tokens decoded (`scemos eval generation --oracle-tokens`)
 BIG_WORLD_ROWS = (
     ("the same, up to 64 plans per segment instead of 32", "recipe60-m64"),
@@ -204,6 +211,16 @@ def tables(results: Path) -> str:
             rows = [(f"the CPU recipe ({command})", [(h, run["evaluation"][h]) for h in ("gt", "random")])]
             rows += [(label, list(_evals(results, s).items())) for label, s in more]
             out += _recipe_block(rows, f"{command}: its own {run['config']['num_scenes']}-room world{world}")
+    run = _load(results / f"{RERUN}.json")
+    if run:
+        command = demo_command(run["config"])
+        rows = [(f"the CPU recipe ({command}, run again from nothing)",
+                 [(h, run["evaluation"][h]) for h in ("gt", "random")])]  # fmt: skip
+        rows += [(label, [(h, r["evaluation"][h]) for h in ("gt", "random")])
+                 for label, r in ((label, _load(results / f"{stem}.json")) for label, stem in RERUN_ROWS) if r]
+        out += _recipe_block(rows, f"{command} run again, and Table 1's rows at its scale on that run: its own "
+                                   f"{run['config']['num_scenes']}-room world, texts that name one object, one "
+                                   "evaluator")  # fmt: skip
     tf = [_load(p) for p in sorted(results.glob("teacher-forced-*.json"))]
     if tf:
         out.append("**Teacher-forced next-token accuracy** of the planner (`teacher_forced.py`; train rooms against "
@@ -437,6 +454,8 @@ def demo_runs(results: Path) -> str:
         wall = sum(x["seconds"]["total"] for x in [*r.get("previous_runs", []), r]) / 60
         runs = len(r.get("previous_runs", [])) + 1
         wall = f"{wall:.1f}" + (f" ({runs} invocations)" if runs > 1 else "")
+        if r.get("shared"):  # a recipe row (recipe_rows.py): the run's other stages are not in its time
+            wall += f" ({', '.join(r['shared']['parts'])} of the run)"
         out.append(f"| {demo_command(r['config'])} | {wall} | {rec['planner_step']} | "
                    f"{rec['num_samples']} ({ev[0]['goal_samples']}) | {pair('{:.3f}', 'goal_accuracy')} | "
                    f"{pair('{:.3f}', 'scene_violations')} | {pair('{:.2f}', 'direction_cosine')} | "

@@ -68,6 +68,16 @@ def share(run: Path, out: Path, row: str) -> None:
             shutil.copy2(src, dest)
 
 
+def mark_shared(report_path: Path, run: Path, row: str) -> dict:
+    """Record in the row's report what it took from the run (its wall time leaves those stages out)."""
+    from scemos_jax.fileio import write_json
+
+    report = json.loads(report_path.read_text())
+    report["shared"] = {"run": str(run), "row": row, "parts": list(SHARED[row])}
+    write_json(report_path, report)
+    return report
+
+
 def main(argv=None) -> int:
     from scemos_jax.demo import run_demo
     from scemos_jax.fileio import write_json
@@ -83,7 +93,8 @@ def main(argv=None) -> int:
     cfg = row_config(args.run, args.row)
     args.out.mkdir(parents=True, exist_ok=True)
     share(args.run, args.out, args.row)
-    report = run_demo(args.out, cfg)
+    run_demo(args.out, cfg)
+    report = mark_shared(args.out / "report.json", args.run, args.row)
     if args.results:
         write_json(args.results, report)
     return 0
