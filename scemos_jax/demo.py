@@ -378,8 +378,8 @@ SIZES = {
     # from true / random headings: goal accuracy 0.748 / 0.631 and scene violations 0.003 / 0.005 of the frames with
     # 8 goal views (seed 1: 0.672 / 0.623 and 0.003 / 0.010; run again from nothing on another machine, 53.8 min:
     # 0.784 / 0.586 and 0.005 / 0.005, demo-cpu-rooms60-distinct-rerun.json), 0.730 / 0.604 and 0.004 / 0.007 with
-    # one view, and
-    # 0.721 / 0.577, 0.015 / 0.016 before plans were scored from the goal's footprint and only a named box was exempt
+    # one view, and 0.721 / 0.577, 0.015 / 0.016 before plans were scored from the goal's footprint and only a named
+    # box was exempt
     # (53.1 min as one command, demo-cpu-rooms60-distinct.json); before texts named one object (distinct_texts=False),
     # 0.613 / 0.568 and 0.013 / 0.016 with the goal head on the 16 x 16 grid (dinov2-imgfocus+g16) read at its
     # mode and candidates at temperature 1.6 (0.613 / 0.423 and 0.010 / 0.011 with its mean at temperature 1), against
