@@ -144,6 +144,11 @@ def _evals(results: Path, stem: str) -> dict:
     return {h: _load(results / f"{stem}-{h}.json") for h in ("gt", "random")}
 
 
+def _report_evals(report: dict) -> list:
+    """A `scemos demo` report's evaluations as a recipe row's [(heading, eval record)]."""
+    return [(h, report["evaluation"][h]) for h in ("gt", "random")]
+
+
 def tables(results: Path) -> str:
     from scemos_jax.evaluation.generation_eval import markdown_header, markdown_row
 
@@ -208,15 +213,14 @@ def tables(results: Path) -> str:
         run = _load(results / f"{stem}.json")
         if run:
             command = demo_command(run["config"])
-            rows = [(f"the CPU recipe ({command})", [(h, run["evaluation"][h]) for h in ("gt", "random")])]
+            rows = [(f"the CPU recipe ({command})", _report_evals(run))]
             rows += [(label, list(_evals(results, s).items())) for label, s in more]
             out += _recipe_block(rows, f"{command}: its own {run['config']['num_scenes']}-room world{world}")
     run = _load(results / f"{RERUN}.json")
     if run:
         command = demo_command(run["config"])
-        rows = [(f"the CPU recipe ({command}, run again from nothing)",
-                 [(h, run["evaluation"][h]) for h in ("gt", "random")])]  # fmt: skip
-        rows += [(label, [(h, r["evaluation"][h]) for h in ("gt", "random")])
+        rows = [(f"the CPU recipe ({command}, run again from nothing)", _report_evals(run))]
+        rows += [(label, _report_evals(r))
                  for label, r in ((label, _load(results / f"{stem}.json")) for label, stem in RERUN_ROWS) if r]
         out += _recipe_block(rows, f"{command} run again, and Table 1's rows at its scale on that run: its own "
                                    f"{run['config']['num_scenes']}-room world, texts that name one object, one "
